@@ -1,0 +1,149 @@
+"""Every constant of the simulator, the gripper, the renderer and the export in one place.
+
+World frame: right-handed, z up, origin on the floor under the cube's centre. Units are the
+simulator's: lengths in metres (the cube is 0.2 m wide), time in seconds, angles in radians.
+The MPM domain is the cube [-0.5, 0.5] x [-0.5, 0.5] x [-floor_height, 1 - floor_height].
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+
+@dataclass
+class MaterialConfig:
+    """PlasticineLab's plasticine: fixed-corotated elasticity + von Mises on the Hencky strain."""
+
+    youngs_modulus: float = 5e3  # Pa
+    poisson_ratio: float = 0.2
+    yield_stress: float = 50.0  # Pa
+    density: float = 1.0  # kg / m^3 (PlasticineLab's value; only ratios matter)
+
+    def validate(self) -> None:
+        if not self.youngs_modulus > 0:
+            raise ValueError(f"sim.material.youngs_modulus={self.youngs_modulus}: expected > 0")
+        if not 0.0 <= self.poisson_ratio < 0.5:
+            raise ValueError(f"sim.material.poisson_ratio={self.poisson_ratio}: expected in [0, 0.5)")
+        if not self.yield_stress > 0:
+            raise ValueError(f"sim.material.yield_stress={self.yield_stress}: expected > 0")
+        if not self.density > 0:
+            raise ValueError(f"sim.material.density={self.density}: expected > 0")
+
+    @property
+    def mu(self) -> float:
+        return self.youngs_modulus / (2 * (1 + self.poisson_ratio))
+
+    @property
+    def lam(self) -> float:
+        e, nu = self.youngs_modulus, self.poisson_ratio
+        return e * nu / ((1 + nu) * (1 - 2 * nu))
+
+    @property
+    def p_wave_speed(self) -> float:
+        return math.sqrt((self.lam + 2 * self.mu) / self.density)
+
+
+@dataclass
+class SimConfig:
+    n_particles: int = 10_000
+    grid_size: int = 64  # cells per side of the unit domain
+    dt: float | None = None  # None: derived from the stability rule (dt_safety * dt_limit)
+    dt_safety: float = 0.8
+    substeps: int = 20  # MPM substeps per env step
+    material: MaterialConfig = field(default_factory=MaterialConfig)
+    cube_size: float = 0.2  # m, side of the initial cube
+    gravity: float = 9.81  # m/s^2
+    floor_friction: float = 0.5  # Coulomb coefficient of the floor
+    finger_friction: float = 0.3  # Coulomb coefficient of the fingers
+    particle_seed: int = 0  # the initial cube's particle sampling: the same in every episode
+    arch: str = "cpu"  # "cpu" or "cuda"; never ti.gpu (it picks slow software Vulkan here)
+    num_threads: int | None = None  # CPU threads for Taichi; None = Taichi's default
+
+    @property
+    def dx(self) -> float:
+        return 1.0 / self.grid_size
+
+    @property
+    def floor_height(self) -> float:
+        """Height of the floor above the bottom of the MPM domain (3 boundary cells)."""
+        return 3 * self.dx
+
+    @property
+    def dt_limit(self) -> float:
+        """Explicit MPM stability: dt <= 0.9 dx / c_p (measured here: E 5e3 stable at 2e-4, not 3e-4)."""
+        return 0.9 * self.dx / self.material.p_wave_speed
+
+    @property
+    def step_dt(self) -> float:
+        return self.resolved_dt * self.substeps
+
+    @property
+    def resolved_dt(self) -> float:
+        return self.dt if self.dt is not None else self.dt_safety * self.dt_limit
+
+    def validate(self) -> None:
+        self.material.validate()
+        if self.n_particles <= 0:
+            raise ValueError(f"sim.n_particles={self.n_particles}: expected a positive particle count")
+        if self.grid_size < 16:
+            raise ValueError(f"sim.grid_size={self.grid_size}: expected >= 16 cells per side")
+        if self.substeps <= 0:
+            raise ValueError(f"sim.substeps={self.substeps}: expected >= 1")
+        if self.dt is not None and not self.dt > 0:
+            raise ValueError(f"sim.dt={self.dt}: expected > 0")
+        if self.dt is not None and self.dt > self.dt_limit:
+            raise ValueError(
+                f"sim.dt={self.dt:.3g} is unstable: explicit MPM needs dt <= 0.9*dx/c_p = {self.dt_limit:.3g} s "
+                f"(dx={self.dx:.4g} m, c_p={self.material.p_wave_speed:.3g} m/s for E={self.material.youngs_modulus:g}, "
+                f"nu={self.material.poisson_ratio:g}, density={self.material.density:g})"
+            )
+        if not 0 < self.cube_size <= 0.5:
+            raise ValueError(f"sim.cube_size={self.cube_size}: expected in (0, 0.5] m")
+        if self.arch not in ("cpu", "cuda"):
+            raise ValueError(f"sim.arch={self.arch!r}: expected 'cpu' or 'cuda'")
+        if self.num_threads is not None and self.num_threads < 1:
+            raise ValueError(f"sim.num_threads={self.num_threads}: expected >= 1")
+
+
+@dataclass
+class GripConfig:
+    """A grip: the fingers close at constant speed for `close_steps`, then open for `open_steps`."""
+
+    close_steps: int = 30
+    open_steps: int = 10
+    finger_radius: float = 0.025  # m
+    finger_length: float = 0.2  # m, the fingers reach from z to z + finger_length
+    closed_gap: float = 0.11  # m, distance between the finger axes when fully closed (surfaces 6 cm apart)
+    approach_clearance: float = 0.02  # m, between material and finger surface when a grip starts
+    # Workspace: actions outside these ranges are refused. z is the fingertip height above the floor.
+    x_range: tuple[float, float] = (-0.06, 0.06)
+    y_range: tuple[float, float] = (-0.06, 0.06)
+    z_range: tuple[float, float] = (0.0, 0.12)
+    r_range: tuple[float, float] = (-math.pi / 2, math.pi / 2)
+    # Training distribution (inside the workspace): nearly every grip squeezes the cube.
+    sample_xy_std: float = 0.02  # m, Gaussian around the centre, clipped to the workspace
+    sample_z_range: tuple[float, float] = (0.0, 0.08)  # uniform fingertip height
+
+    @property
+    def steps(self) -> int:
+        return self.close_steps + self.open_steps
+
+    @property
+    def ranges(self) -> dict[str, tuple[float, float]]:
+        return {"x": self.x_range, "y": self.y_range, "z": self.z_range, "r": self.r_range}
+
+
+@dataclass
+class RenderConfig:
+    image_size: int = 512  # rendered top-down image, pixels per side
+    out_size: int = 224  # area-downsampled size stored in the datasets
+    view_size: float = 0.5  # m of floor across the image, centred on the origin
+    blur: int = 4  # half-width of the height-map box blur (smooths particle splats)
+
+
+@dataclass
+class EpisodeConfig:
+    grips: int = 3
+    fps: int = 13  # control-rate dataset: a 40-step grip lasts 40 / 13 = 3.1 s of recorded time
+    grip_fps: int = 1  # grip-level dataset: one frame per grip boundary

@@ -1,0 +1,259 @@
+"""`deform-export`: simulate grip episodes and write them as LeRobot datasets.
+
+Writes, all at once and only when everything succeeded:
+  <root>/                 grip-level dataset (one frame per grip boundary) + particles/ + README.md
+  <root>_frames/          control-rate dataset (every env step) of the same episodes
+Work happens in a hidden staging folder beside <root>; simulated episodes are cached there,
+so re-running the same command after an interruption resumes instead of starting over.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import multiprocessing as mp
+import os
+import shutil
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import draccus
+import numpy as np
+from tqdm import tqdm
+
+from deform_dataset.config import EpisodeConfig, GripConfig, RenderConfig, SimConfig
+from deform_dataset.episodes import ACTION_NAMES, STATE_NAMES, Episode
+
+TASK = "squeeze the plasticine cube"
+IMAGE_KEY = "observation.images.top"
+SIM_META = "meta/deform_sim.json"  # the simulator configuration, read back by deform-eval
+CARD_TEMPLATE = Path(__file__).resolve().parent.parent / "cards" / "dataset_card.md"
+
+
+@dataclass
+class ExportConfig:
+    root: Path = Path("outputs/datasets/plasticine_grips")
+    repo_id: str = "local/plasticine_grips"
+    episodes: int = 60
+    val_episodes: int = 10  # the last ones
+    grips: int = 3
+    seed: int = 0  # episode i uses seed + i
+    workers: int = 1  # simulation processes; any count gives the same bytes
+    overwrite: bool = False
+    frames: bool = True  # also write the control-rate dataset <root>_frames
+    vcodec: str = "libsvtav1"  # LeRobot's default (AV1); "h264" also works
+    sim: SimConfig = field(default_factory=SimConfig)
+    grip: GripConfig = field(default_factory=GripConfig)
+    render: RenderConfig = field(default_factory=RenderConfig)
+    episode: EpisodeConfig = field(default_factory=EpisodeConfig)
+
+    @property
+    def frames_root(self) -> Path:
+        return self.root.with_name(self.root.name + "_frames")
+
+    @property
+    def staging(self) -> Path:
+        return self.root.with_name(f".{self.root.name}.staging")
+
+    def validate(self) -> None:
+        self.sim.validate()
+        if self.episodes < 1:
+            raise ValueError(f"--episodes={self.episodes}: expected >= 1")
+        if not 0 <= self.val_episodes < self.episodes:
+            raise ValueError(f"--val_episodes={self.val_episodes}: expected in [0, episodes={self.episodes})")
+        if self.grips < 1:
+            raise ValueError(f"--grips={self.grips}: expected >= 1")
+        if self.workers < 1:
+            raise ValueError(f"--workers={self.workers}: expected >= 1")
+        if self.render.out_size % 14:
+            raise ValueError(f"--render.out_size={self.render.out_size}: expected a multiple of 14 (ViT patches)")
+
+    def fingerprint(self) -> dict:
+        """What determines the bytes of the episodes (not where they go or how many workers)."""
+        d = dataclasses.asdict(self)
+        for k in ("root", "repo_id", "workers", "overwrite", "episodes", "val_episodes", "frames", "vcodec"):
+            d.pop(k)
+        d["sim"].pop("num_threads")
+        return json.loads(json.dumps(d, default=str))
+
+
+def splits(cfg: ExportConfig) -> dict[str, str]:
+    n_train = cfg.episodes - cfg.val_episodes
+    out = {"train": f"0:{n_train}"}
+    if cfg.val_episodes:
+        out["val"] = f"{n_train}:{cfg.episodes}"
+    return out
+
+
+def features(cfg: ExportConfig, action_names: list[str]) -> dict:
+    s = cfg.render.out_size
+    return {
+        IMAGE_KEY: {"dtype": "video", "shape": (s, s, 3), "names": ["height", "width", "channels"]},
+        "observation.state": {"dtype": "float32", "shape": (len(STATE_NAMES),), "names": STATE_NAMES},
+        "action": {"dtype": "float32", "shape": (len(action_names),), "names": action_names},
+    }
+
+
+# ---- simulation (one Taichi runtime per worker process) -------------------------------------
+_SIM = None
+
+
+def _simulate(args: tuple[ExportConfig, int, Path]) -> int:
+    global _SIM
+    cfg, index, path = args
+    from deform_dataset.episodes import simulate_episode
+    from deform_dataset.sim import PlasticineSim
+
+    if _SIM is None:
+        _SIM = PlasticineSim(cfg.sim, cfg.grip, cfg.render)
+    episode = simulate_episode(_SIM, cfg.seed + index, cfg.grips, cfg.render, where=f"episode {index}")
+    tmp = path.with_suffix(".tmp.npz")
+    np.savez(tmp, **episode.arrays())
+    os.replace(tmp, path)  # a cached episode is complete or absent
+    return index
+
+
+def simulate_all(cfg: ExportConfig, cache: Path) -> None:
+    todo = [i for i in range(cfg.episodes) if not (cache / f"episode_{i:06d}.npz").exists()]
+    if len(todo) < cfg.episodes:
+        print(f"resuming: {cfg.episodes - len(todo)} of {cfg.episodes} episodes already simulated in {cache}")
+    jobs = [(cfg, i, cache / f"episode_{i:06d}.npz") for i in todo]
+    bar = tqdm(total=len(jobs), desc="simulating episodes", unit="ep")
+    if cfg.workers == 1 or len(jobs) <= 1:
+        for job in jobs:
+            _simulate(job)
+            bar.update()
+    else:
+        # spawn: Taichi's runtime does not survive fork; each worker compiles once (offline cache).
+        sim_cfg = dataclasses.replace(cfg.sim, num_threads=cfg.sim.num_threads or 1)
+        jobs = [(dataclasses.replace(cfg, sim=sim_cfg), i, p) for _, i, p in jobs]
+        with mp.get_context("spawn").Pool(min(cfg.workers, len(jobs))) as pool:
+            for _ in pool.imap_unordered(_simulate, jobs):
+                bar.update()
+    bar.close()
+
+
+# ---- writing ------------------------------------------------------------------------------------
+def write_datasets(cfg: ExportConfig, cache: Path, grip_root: Path, frames_root: Path | None) -> dict:
+    from lerobot.configs.video import RGBEncoderConfig
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    encoder = RGBEncoderConfig(vcodec=cfg.vcodec)
+    grip_ds = LeRobotDataset.create(cfg.repo_id, fps=cfg.episode.grip_fps, features=features(cfg, ACTION_NAMES),
+                                    root=grip_root, robot_type="two_finger_gripper", rgb_encoder=encoder,
+                                    streaming_encoding=True)
+    frames_ds = None
+    if frames_root is not None:
+        frames_ds = LeRobotDataset.create(cfg.repo_id + "_frames", fps=cfg.episode.fps,
+                                          features=features(cfg, STATE_NAMES), root=frames_root,
+                                          robot_type="two_finger_gripper", rgb_encoder=encoder,
+                                          streaming_encoding=True)
+    (grip_root / "particles").mkdir()
+    n_frames = 0
+    for i in tqdm(range(cfg.episodes), desc="writing LeRobot datasets", unit="ep"):
+        with np.load(cache / f"episode_{i:06d}.npz") as a:
+            ep = Episode.from_arrays(a)
+        for img, state, action in zip(ep.grip_images, ep.grip_states, ep.grip_level_actions):
+            grip_ds.add_frame({IMAGE_KEY: img, "observation.state": state, "action": action, "task": TASK})
+        grip_ds.save_episode()
+        if frames_ds is not None:
+            for img, state, action in zip(ep.frame_images, ep.frame_states, ep.frame_actions):
+                frames_ds.add_frame({IMAGE_KEY: img, "observation.state": state, "action": action, "task": TASK})
+            frames_ds.save_episode()
+            n_frames += len(ep.frame_images)
+        np.savez(grip_root / "particles" / f"episode_{i:06d}.npz", positions=ep.particles, actions=ep.grip_actions)
+    for ds, root in ((grip_ds, grip_root), (frames_ds, frames_root)):
+        if ds is None:
+            continue
+        ds.finalize()
+        info_path = root / "meta" / "info.json"
+        info = json.loads(info_path.read_text())
+        info["splits"] = splits(cfg)
+        info_path.write_text(json.dumps(info, indent=4))
+    sim_meta = {"export": cfg.fingerprint(), "episodes": cfg.episodes, "splits": splits(cfg),
+                "dt": cfg.sim.resolved_dt, "dt_limit": cfg.sim.dt_limit}
+    (grip_root / SIM_META).write_text(json.dumps(sim_meta, indent=2))
+    return {"grip_frames": cfg.episodes * (cfg.grips + 1), "control_frames": n_frames}
+
+
+def write_card(cfg: ExportConfig, root: Path, counts: dict, command: str) -> None:
+    from deform_dataset.card import fill_dataset_card
+
+    (root / "README.md").write_text(fill_dataset_card(CARD_TEMPLATE.read_text(), cfg, counts, command))
+
+
+# ---- the command ------------------------------------------------------------------------------
+def check_target(path: Path, overwrite: bool, flag_hint: str) -> None:
+    if path.exists() and not path.is_dir():
+        raise FileExistsError(f"{flag_hint}={path} exists and is not a folder")
+    if path.exists() and any(path.iterdir()) and not overwrite:
+        raise FileExistsError(f"{flag_hint}={path} exists and is not empty; pass --overwrite=true to replace it")
+
+
+def export(cfg: ExportConfig, command: str = "deform-export") -> dict:
+    """Simulate and write both datasets; returns a summary. Nothing appears at root until done."""
+    cfg.validate()
+    cfg.root = Path(cfg.root)
+    check_target(cfg.root, cfg.overwrite, "--root")
+    if cfg.frames:
+        check_target(cfg.frames_root, cfg.overwrite, "--root (its control-rate sibling)")
+    start = time.time()
+    staging = cfg.staging
+    try:
+        staging.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise PermissionError(f"--root={cfg.root}: cannot create {staging} ({e.strerror}); choose a writable folder") from e
+    if not os.access(staging, os.W_OK):
+        raise PermissionError(f"--root={cfg.root}: {staging.parent} is not writable; choose a writable folder")
+    fingerprint_path, cache = staging / "fingerprint.json", staging / "episodes"
+    fingerprint = json.dumps(cfg.fingerprint(), sort_keys=True)
+    if fingerprint_path.exists() and fingerprint_path.read_text() != fingerprint:
+        print(f"discarding {staging}: it was made with another configuration")
+        shutil.rmtree(staging)
+        staging.mkdir(parents=True)
+    fingerprint_path.write_text(fingerprint)
+    cache.mkdir(exist_ok=True)
+    simulate_all(cfg, cache)
+
+    grip_out, frames_out = staging / "grip", staging / "frames"
+    for stale in (grip_out, frames_out):  # a previous write that did not finish: redo it
+        if stale.exists():
+            shutil.rmtree(stale)
+    counts = write_datasets(cfg, cache, grip_out, frames_out if cfg.frames else None)
+    write_card(cfg, grip_out, counts, command)
+
+    # Install: the frames dataset first, the grip-level dataset (the one training reads) last.
+    for out, target in ((frames_out, cfg.frames_root), (grip_out, cfg.root)):
+        if not out.exists():
+            continue
+        if target.exists():
+            shutil.rmtree(target)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        os.replace(out, target)
+    shutil.rmtree(staging)
+    summary = {"root": str(cfg.root), "frames_root": str(cfg.frames_root) if cfg.frames else None,
+               "episodes": cfg.episodes, **counts, "wall_time_s": round(time.time() - start, 1)}
+    return summary
+
+
+def main() -> None:
+    logging.basicConfig(level=logging.WARNING)
+    cfg = draccus.parse(config_class=ExportConfig, args=sys.argv[1:])
+    command = " ".join(["deform-export", *sys.argv[1:]])
+    try:
+        summary = export(cfg, command)
+    except (ValueError, FileExistsError, PermissionError, RuntimeError) as e:
+        raise SystemExit(f"deform-export: error: {e}") from None
+    print(f"\nexported {summary['episodes']} episodes in {summary['wall_time_s']} s")
+    print(f"  grip-level dataset:   {summary['root']} ({summary['grip_frames']} frames)")
+    if summary["frames_root"]:
+        print(f"  control-rate dataset: {summary['frames_root']} ({summary['control_frames']} frames)")
+    print(f"  particles:            {summary['root']}/particles/episode_XXXXXX.npz")
+    print(f"look at it: lerobot-dataset-viz --repo-id {cfg.repo_id} --root {summary['root']} --episode-index 0")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,102 @@
+"""Top-down orthographic camera: particle splats -> height map -> shaded RGB.
+
+An orthographic ray march from above equals a height map, so splatting each particle as a
+sphere cap (atomic max) is exact for what the camera sees and ~35x cheaper than marching.
+Image rows run along -y (the top of the image is +y), columns along +x.
+"""
+
+
+
+import cv2
+import numpy as np
+import taichi as ti
+
+from deform_dataset.config import RenderConfig
+
+PLASTICINE_RGB = (0.96, 0.78, 0.18)
+FLOOR_RGB = (0.55, 0.56, 0.58)
+FINGER_RGB = (0.22, 0.24, 0.30)
+LIGHT = (-0.35, 0.45, 0.82)  # unit vector, from the upper left
+
+
+def downsample(image: np.ndarray, size: int) -> np.ndarray:
+    """Area-average resize (the 512 -> 224 step): no aliasing of the particle texture."""
+    if image.shape[0] == size:
+        return image
+    return cv2.resize(image, (size, size), interpolation=cv2.INTER_AREA)
+
+
+@ti.data_oriented
+class TopDownRenderer:
+    def __init__(self, cfg: RenderConfig, sim):
+        self.cfg, self.sim = cfg, sim
+        s = cfg.image_size
+        self.pixel = cfg.view_size / s  # metres per pixel
+        spacing = (sim.cfg.cube_size**3 / sim.cfg.n_particles) ** (1 / 3)
+        self.splat_radius = 0.8 * spacing  # overlapping caps: a closed surface at any particle count
+        self.cube_size = sim.cfg.cube_size
+        self.height = ti.field(ti.f32, (s, s))
+        self.smooth = ti.field(ti.f32, (s, s))
+        self.rgb = ti.Vector.field(3, ti.u8, (s, s))
+
+    def render(self) -> np.ndarray:
+        sim = self.sim
+        self.splat(sim.x, sim.offset[0], sim.offset[1], sim.offset[2])
+        self.blur()
+        feet = sim.finger_pos.to_numpy().astype(np.float64) - sim.offset
+        self.shade(feet[0, 0], feet[0, 1], feet[1, 0], feet[1, 1])
+        return self.rgb.to_numpy()
+
+    @ti.kernel
+    def splat(self, x: ti.template(), ox: ti.f32, oy: ti.f32, oz: ti.f32):
+        s, half = self.cfg.image_size, self.cfg.view_size / 2
+        r = self.splat_radius
+        r_px = ti.cast(ti.ceil(r / self.pixel), ti.i32)
+        for I in ti.grouped(self.height):
+            self.height[I] = 0.0
+        for p in x:
+            wx, wy, wz = x[p][0] - ox, x[p][1] - oy, x[p][2] - oz
+            col_c = ti.cast((wx + half) / self.pixel, ti.i32)
+            row_c = ti.cast((half - wy) / self.pixel, ti.i32)
+            for di, dj in ti.ndrange((-r_px, r_px + 1), (-r_px, r_px + 1)):
+                row, col = row_c + di, col_c + dj
+                if 0 <= row < s and 0 <= col < s:
+                    px = (col + 0.5) * self.pixel - half - wx
+                    py = half - (row + 0.5) * self.pixel - wy
+                    d2 = px * px + py * py
+                    if d2 < r * r:
+                        ti.atomic_max(self.height[row, col], wz + ti.sqrt(r * r - d2))
+
+    @ti.kernel
+    def blur(self):
+        b = self.cfg.blur
+        for i, j in self.smooth:
+            total, count = 0.0, 0
+            if self.height[i, j] > 0:  # blur only inside the material: sharp silhouette, smooth surface
+                for di, dj in ti.ndrange((-b, b + 1), (-b, b + 1)):
+                    h = self.height[ti.math.clamp(i + di, 0, self.cfg.image_size - 1),
+                                    ti.math.clamp(j + dj, 0, self.cfg.image_size - 1)]
+                    if h > 0:
+                        total += h
+                        count += 1
+                total /= count
+            self.smooth[i, j] = total
+
+    @ti.kernel
+    def shade(self, f0x: ti.f32, f0y: ti.f32, f1x: ti.f32, f1y: ti.f32):
+        s, half, px = self.cfg.image_size, self.cfg.view_size / 2, self.pixel
+        light = ti.Vector(LIGHT)
+        for i, j in self.rgb:
+            h = self.smooth[i, j]
+            colour = ti.Vector(FLOOR_RGB)
+            if h > 0:
+                dhdx = (self.smooth[i, ti.min(j + 1, s - 1)] - self.smooth[i, ti.max(j - 1, 0)]) / (2 * px)
+                dhdy = (self.smooth[ti.max(i - 1, 0), j] - self.smooth[ti.min(i + 1, s - 1), j]) / (2 * px)
+                normal = ti.Vector([-dhdx, -dhdy, 1.0]).normalized()
+                lambert = 0.35 + 0.65 * ti.max(normal.dot(light), 0.0)
+                colour = ti.Vector(PLASTICINE_RGB) * lambert * (0.8 + 0.2 * ti.min(h / self.cube_size, 1.5))
+            wx, wy = (j + 0.5) * px - half, half - (i + 0.5) * px
+            r2 = self.sim.finger_radius ** 2
+            if (wx - f0x) ** 2 + (wy - f0y) ** 2 < r2 or (wx - f1x) ** 2 + (wy - f1y) ** 2 < r2:
+                colour = ti.Vector(FINGER_RGB)
+            self.rgb[i, j] = ti.cast(ti.math.clamp(colour * 255 + 0.5, 0, 255), ti.u8)

@@ -1,0 +1,401 @@
+"""3D MLS-MPM plasticine squeezed by two vertical cylindrical fingers (Taichi).
+
+Material as in PlasticineLab: fixed-corotated elasticity, von Mises return mapping on the
+Hencky strain. Particle-to-grid runs over 4-coloured tiles with plain adds in a fixed
+order (see `p2g`): bit-identical for any CPU thread count, and faster than atomics.
+
+Internally the domain is [0, 1]^3 with z up; the world frame (what callers see) has its
+origin on the floor under the cube's centre: world = sim - (0.5, 0.5, floor_height).
+"""
+
+
+
+import math
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+import taichi as ti
+
+from deform_dataset.config import GripConfig, RenderConfig, SimConfig
+
+TILE = 4  # cells per tile side: same-colour tiles must be > 3 cells apart (stencil 3 + 1 cell of drift)
+
+
+class SimulationError(RuntimeError):
+    """NaN, or particles leaving the domain."""
+
+
+class ActionOutOfRange(ValueError):
+    """A grip outside the gripper's workspace."""
+
+
+@dataclass(frozen=True)
+class GripAction:
+    """One grip: finger midpoint (x, y), fingertip height z above the floor, rotation r about z."""
+
+    x: float
+    y: float
+    z: float
+    r: float
+
+    NAMES = ("x", "y", "z", "r")
+
+    @classmethod
+    def from_array(cls, a) -> "GripAction":
+        a = np.asarray(a, dtype=np.float64).reshape(-1)
+        if a.shape != (4,):
+            raise ActionOutOfRange(f"grip action has shape {a.shape}: expected (4,) = (x, y, z, r)")
+        return cls(*map(float, a))
+
+    def to_array(self) -> np.ndarray:
+        return np.array([self.x, self.y, self.z, self.r], dtype=np.float32)
+
+    def validate(self, grip: GripConfig, where: str = "") -> None:
+        for name, (lo, hi) in grip.ranges.items():
+            value = getattr(self, name)
+            if not (math.isfinite(value) and lo <= value <= hi):
+                raise ActionOutOfRange(
+                    f"{where + ': ' if where else ''}grip {name}={value!r} is outside the workspace "
+                    f"[{lo:.4g}, {hi:.4g}]; allowed ranges: "
+                    + ", ".join(f"{k} in [{a:.4g}, {b:.4g}]" for k, (a, b) in grip.ranges.items())
+                )
+
+
+_TI_SETTINGS: tuple | None = None
+
+
+def init_taichi(arch: str = "cpu", num_threads: int | None = None) -> None:
+    """ti.init once per process. ti.gpu is never used: here it silently picks software Vulkan."""
+    global _TI_SETTINGS
+    settings = (arch, num_threads)
+    if _TI_SETTINGS == settings:
+        return
+    if _TI_SETTINGS is not None:
+        raise RuntimeError(f"Taichi already initialised with (arch, threads)={_TI_SETTINGS}; asked for {settings}. "
+                           "Use one setting per process.")
+    kwargs = dict(arch=ti.cpu if arch == "cpu" else ti.cuda, default_fp=ti.f32, random_seed=0,
+                  offline_cache=True, log_level=ti.WARN)
+    if arch == "cpu" and num_threads is not None:
+        kwargs["cpu_max_num_threads"] = num_threads
+    ti.init(**kwargs)
+    if arch == "cuda" and ti.lang.impl.current_cfg().arch != ti.cuda:
+        raise RuntimeError("sim.arch=cuda was asked for but Taichi could not start CUDA (it fell back to CPU)")
+    _TI_SETTINGS = settings
+
+
+@ti.data_oriented
+class PlasticineSim:
+    def __init__(self, sim: SimConfig | None = None, grip: GripConfig | None = None,
+                 render: RenderConfig | None = None):
+        from deform_dataset.render import TopDownRenderer
+
+        self.cfg, self.grip_cfg = sim or SimConfig(), grip or GripConfig()
+        self.cfg.validate()
+        init_taichi(self.cfg.arch, self.cfg.num_threads)
+        c, n = self.cfg, self.cfg.grid_size
+        self.n, self.dx, self.dt = n, c.dx, c.resolved_dt
+        self.offset = np.array([0.5, 0.5, c.floor_height], dtype=np.float64)
+        self.p_vol = c.cube_size**3 / c.n_particles
+        mat = c.material
+        # Plain floats: Taichi bakes them into the kernels as constants.
+        self.mu, self.lam, self.yield_stress = mat.mu, mat.lam, mat.yield_stress
+        self.inv_density, self.gravity = 1.0 / mat.density, c.gravity
+        self.floor_friction, self.finger_friction = c.floor_friction, c.finger_friction
+        self.finger_radius, self.finger_length = self.grip_cfg.finger_radius, self.grip_cfg.finger_length
+        self.x = ti.Vector.field(3, ti.f32, c.n_particles)
+        self.v = ti.Vector.field(3, ti.f32, c.n_particles)
+        self.C = ti.Matrix.field(3, 3, ti.f32, c.n_particles)
+        self.F = ti.Matrix.field(3, 3, ti.f32, c.n_particles)
+        self.grid_mv = ti.Vector.field(3, ti.f32, (n, n, n))  # momentum / p_mass
+        self.grid_m = ti.field(ti.f32, (n, n, n))  # mass / p_mass
+        # Particles sorted into 4x4-cell columns (tiles) in 4 colours, refreshed every env step.
+        self.tiles_per_side = -(-n // TILE)
+        self.order = ti.field(ti.i32, c.n_particles)
+        self.tile_start = ti.field(ti.i32, (4, self.tiles_per_side**2))
+        self.tile_count = ti.field(ti.i32, (4, self.tiles_per_side**2))
+        self.grid_v = ti.Vector.field(3, ti.f32, (n, n, n))
+        # Fingers: axis foot (x, y, z of the fingertip) and velocity, in sim coordinates.
+        self.finger_pos = ti.Vector.field(3, ti.f32, 2)
+        self.finger_vel = ti.Vector.field(3, ti.f32, 2)
+        self.bounds = ti.field(ti.i32, 7)  # min cell xyz, max cell xyz, NaN flag
+        self.renderer = TopDownRenderer(render or RenderConfig(), self)
+        self.reset()
+
+    # ---- state ---------------------------------------------------------------------------
+    def initial_positions(self) -> np.ndarray:
+        """The cube, sampled once (scrambled Halton: even coverage, no clumps)."""
+        from scipy.stats import qmc
+
+        c = self.cfg
+        u = qmc.Halton(d=3, scramble=True, seed=c.particle_seed).random(c.n_particles)
+        lo = np.array([-c.cube_size / 2, -c.cube_size / 2, 0.0])
+        return (lo + u * c.cube_size).astype(np.float32)
+
+    def reset(self) -> None:
+        self.set_particles(self.initial_positions())
+        self.v.fill(0)
+        self.C.fill(0)
+        self.F.from_numpy(np.tile(np.eye(3, dtype=np.float32), (self.cfg.n_particles, 1, 1)))
+        self.park_fingers()
+
+    def set_particles(self, world_xyz: np.ndarray) -> None:
+        self.x.from_numpy((world_xyz + self.offset).astype(np.float32))
+
+    def particles(self) -> np.ndarray:
+        """Particle positions, float32 (N, 3), world frame."""
+        return (self.x.to_numpy().astype(np.float64) - self.offset).astype(np.float32)
+
+    # ---- fingers ---------------------------------------------------------------------------
+    def home_state(self) -> np.ndarray:
+        """Where the open fingers wait between grips: at the view's edge, away from the material."""
+        g = self.grip_cfg
+        return np.array([0.0, 0.0, g.z_range[1], 0.0, 0.44], dtype=np.float32)
+
+    def park_fingers(self) -> None:
+        self.set_fingers(self.home_state())
+
+    def set_fingers(self, state, velocity_of_gap: float = 0.0) -> None:
+        """Place both fingers from a gripper state (x, y, z, r, gap); the gap may change at a rate."""
+        x, y, z, r, gap = map(float, state)
+        self.state = np.array([x, y, z, r, gap], dtype=np.float32)
+        axis = np.array([math.cos(r), math.sin(r), 0.0])
+        mid = np.array([x, y, z]) + self.offset
+        for i, sign in enumerate((-1.0, 1.0)):
+            self.finger_pos[i] = (mid + sign * gap / 2 * axis).tolist()
+            self.finger_vel[i] = (sign * velocity_of_gap / 2 * axis).tolist()
+
+    def gripper_state(self) -> np.ndarray:
+        return self.state.copy()
+
+    def finger_cylinders(self) -> tuple[np.ndarray, float, float]:
+        """Centres (2, 3) of the two vertical finger cylinders (world frame), radius, length."""
+        g = self.grip_cfg
+        centres = self.finger_pos.to_numpy().astype(np.float64) - self.offset
+        centres[:, 2] += g.finger_length / 2
+        return centres.astype(np.float32), g.finger_radius, g.finger_length
+
+    def open_gap(self, action: GripAction) -> float:
+        """Widest material along the grip axis, plus clearance: the fingers start outside it."""
+        g = self.grip_cfg
+        p = self.particles().astype(np.float64)
+        axis = np.array([math.cos(action.r), math.sin(action.r)])
+        rel = p[:, :2] - (action.x, action.y)
+        along, across = rel @ axis, np.abs(rel @ np.array([-axis[1], axis[0]]))
+        near = (across < g.finger_radius + 2 * self.dx) & (p[:, 2] >= action.z - self.dx)
+        reach = np.abs(along[near]).max() if near.any() else 0.0
+        return max(2 * (reach + g.finger_radius + g.approach_clearance), g.closed_gap)
+
+    # ---- one grip ----------------------------------------------------------------------------
+    def grip(self, action, on_step: Callable[[int], None] | None = None, where: str = "") -> None:
+        """Close the fingers at constant speed toward the midpoint, open them, park them at home.
+
+        The fingers start `open_gap` apart (outside the material), close to `closed_gap` in
+        `close_steps` env steps and reopen in `open_steps`. on_step(step) runs after each step.
+        """
+        action = action if isinstance(action, GripAction) else GripAction.from_array(action)
+        action.validate(self.grip_cfg, where)
+        g = self.grip_cfg
+        gap_open = self.open_gap(action)
+        gap_closed = min(g.closed_gap, gap_open)
+        pose = (action.x, action.y, action.z, action.r)
+        schedule = [(gap_open + (gap_closed - gap_open) * s / g.close_steps, (gap_closed - gap_open) / g.close_steps)
+                    for s in range(g.close_steps)]
+        schedule += [(gap_closed + (gap_open - gap_closed) * s / g.open_steps, (gap_open - gap_closed) / g.open_steps)
+                     for s in range(g.open_steps)]
+        for step, (gap, dgap) in enumerate(schedule):
+            self.set_fingers((*pose, gap), velocity_of_gap=dgap / self.cfg.step_dt)
+            self.env_step(where=f"{where} step {step}")
+            if step == len(schedule) - 1:  # opened: lift away, so grip boundaries all look alike
+                self.park_fingers()
+            if on_step is not None:
+                on_step(step)
+
+    def env_step(self, where: str = "") -> None:
+        lo, hi = self.active_box(where)
+        tiles_per_colour = self.sort_into_tiles()
+        box = (*lo.tolist(), *hi.tolist())
+        for _ in range(self.cfg.substeps):
+            self.clear_grid(*box)
+            for colour, n_tiles in enumerate(tiles_per_colour):
+                if n_tiles:
+                    self.p2g(colour, n_tiles)
+            self.grid_update(*box)
+            self.g2p()
+
+    def sort_into_tiles(self) -> list[int]:
+        """Counting sort of the particles by (colour, tile); stable, so the order is deterministic."""
+        base = np.floor(self.x.to_numpy()[:, :2] * self.n - 0.5).astype(np.int64)
+        tx, ty = base[:, 0] // TILE, base[:, 1] // TILE
+        colour = (tx % 2) * 2 + ty % 2
+        tiles = self.tiles_per_side**2
+        key = colour * tiles + tx * self.tiles_per_side + ty
+        self.order.from_numpy(np.argsort(key, kind="stable").astype(np.int32))
+        counts = np.bincount(key, minlength=4 * tiles).reshape(4, tiles)
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).reshape(4, tiles)
+        start, count = np.zeros((4, tiles), np.int32), np.zeros((4, tiles), np.int32)
+        used = []
+        for c in range(4):  # keep only non-empty tiles, packed at the front of each colour's row
+            nz = np.flatnonzero(counts[c])
+            start[c, : len(nz)], count[c, : len(nz)] = starts[c, nz], counts[c, nz]
+            used.append(len(nz))
+        self.tile_start.from_numpy(start)
+        self.tile_count.from_numpy(count)
+        return used
+
+    def active_box(self, where: str) -> tuple[np.ndarray, np.ndarray]:
+        """Grid cells that particles can reach this env step; also the NaN / escape check."""
+        self.compute_bounds()
+        b = self.bounds.to_numpy()
+        margin, n = 3, self.n
+        if b[6]:
+            raise SimulationError(f"{where}: NaN in particle state (the simulation diverged; lower sim.dt)")
+        if b[:3].min() < 2 or b[3:6].max() > n - 3:  # the 3x3x3 stencil must stay inside the grid
+            raise SimulationError(f"{where}: particles left the domain (cells {b[:3].tolist()}..{b[3:6].tolist()}, "
+                                  f"grid {n}^3)")
+        return np.maximum(b[:3] - margin, 0), np.minimum(b[3:6] + margin + 1, n)
+
+    @ti.kernel
+    def compute_bounds(self):
+        for i in range(3):
+            self.bounds[i] = 1 << 30
+            self.bounds[3 + i] = -(1 << 30)
+        self.bounds[6] = 0
+        for p in self.x:
+            xp = self.x[p]
+            if not (xp.norm_sqr() >= 0):  # NaN fails every comparison
+                self.bounds[6] = 1
+            else:
+                cell = ti.cast(ti.math.clamp(xp * self.n, -1.0, self.n + 1.0), ti.i32)
+                for i in ti.static(range(3)):
+                    ti.atomic_min(self.bounds[i], cell[i])
+                    ti.atomic_max(self.bounds[3 + i], cell[i])
+
+    # ---- MLS-MPM kernels -------------------------------------------------------------------------
+    @ti.kernel
+    def clear_grid(self, x0: ti.i32, y0: ti.i32, z0: ti.i32, x1: ti.i32, y1: ti.i32, z1: ti.i32):
+        for I in ti.grouped(ti.ndrange((x0, x1), (y0, y1), (z0, z1))):
+            self.grid_mv[I] = ti.Vector.zero(ti.f32, 3)
+            self.grid_m[I] = 0.0
+
+    @ti.kernel
+    def p2g(self, colour: ti.i32, n_tiles: ti.i32):
+        """Scatter the particles of one tile colour: one thread per tile, plain (non-atomic) adds.
+
+        Same-colour tiles are 4 cells apart, so their 3x3x3 stencils never share a node even
+        if a particle drifts a cell from the tile it was sorted into. Each node thus sums its
+        contributions in a fixed order (colour, then particle index): bit-identical for any
+        thread count, and no atomic read-modify-writes (those were half of p2g's time).
+        """
+        dt, inv_dx, mu, lam = self.dt, 1.0 / self.dx, self.mu, self.lam
+        stress_scale = -dt * 4 * inv_dx * inv_dx * self.inv_density  # p_vol / p_mass = 1 / density
+        ti.loop_config(block_dim=1)  # a handful of heavy tiles: hand them out one at a time
+        for t in range(n_tiles):
+            start, count = self.tile_start[colour, t], self.tile_count[colour, t]
+            for q in range(count):
+                p = self.order[start + q]
+                Xp = self.x[p] * inv_dx
+                base = ti.cast(Xp - 0.5, ti.i32)
+                fx = Xp - base
+                w = [0.5 * (1.5 - fx) ** 2, 0.75 - (fx - 1) ** 2, 0.5 * (fx - 0.5) ** 2]
+                F = (ti.Matrix.identity(ti.f32, 3) + dt * self.C[p]) @ self.F[p]
+                U, sig, V = ti.svd(F)
+                # von Mises on the Hencky strain: project the deviatoric log-strain onto the yield surface.
+                eps = ti.Vector([ti.log(ti.max(sig[d, d], 0.05)) for d in ti.static(range(3))])
+                dev = eps - eps.sum() / 3
+                excess = dev.norm() - self.yield_stress / (2 * mu)
+                if excess > 0:
+                    eps -= excess / dev.norm() * dev
+                sig_new = ti.Matrix([[ti.exp(eps[0]), 0, 0], [0, ti.exp(eps[1]), 0], [0, 0, ti.exp(eps[2])]])
+                F = U @ sig_new @ V.transpose()
+                self.F[p] = F
+                J = sig_new[0, 0] * sig_new[1, 1] * sig_new[2, 2]
+                # Fixed corotated Kirchhoff stress 2 mu (F - R) F^T + lam J (J - 1) I, with R = U V^T.
+                kirchhoff = 2 * mu * (F - U @ V.transpose()) @ F.transpose() + ti.Matrix.identity(ti.f32, 3) * lam * J * (J - 1)
+                affine = stress_scale * kirchhoff + self.C[p]
+                vp = self.v[p]
+                for i, j, k in ti.static(ti.ndrange(3, 3, 3)):
+                    offset = ti.Vector([i, j, k])
+                    weight = w[i][0] * w[j][1] * w[k][2]
+                    node = base + offset
+                    self.grid_mv[node] = self.grid_mv[node] + weight * (vp + affine @ ((offset - fx) * self.dx))
+                    self.grid_m[node] = self.grid_m[node] + weight
+
+    @ti.func
+    def finger_sdf(self, q, f):
+        """Signed distance and outward normal of finger f (a vertical capped cylinder)."""
+        foot = self.finger_pos[f]
+        radius, length = self.finger_radius, self.finger_length
+        rel_xy = ti.Vector([q[0] - foot[0], q[1] - foot[1]])
+        rho = rel_xy.norm() + 1e-9
+        d_rad = rho - radius
+        d_ax = ti.max(foot[2] - q[2], q[2] - (foot[2] + length))
+        radial_n = ti.Vector([rel_xy[0] / rho, rel_xy[1] / rho, 0.0])
+        axial_n = ti.Vector([0.0, 0.0, 1.0 if q[2] > foot[2] + length / 2 else -1.0])
+        sdf = 0.0
+        n = radial_n
+        if d_rad > 0 and d_ax > 0:
+            sdf = ti.sqrt(d_rad * d_rad + d_ax * d_ax)
+            n = (d_rad * radial_n + d_ax * axial_n) / sdf
+        elif d_ax > d_rad:
+            sdf, n = d_ax, axial_n
+        else:
+            sdf = d_rad
+        return sdf, n
+
+    @ti.func
+    def coulomb(self, v_rel, n, friction):
+        """Remove the approaching normal velocity; the tangential part loses friction * |v_n|."""
+        vn = v_rel.dot(n)
+        out = v_rel
+        if vn < 0:
+            vt = v_rel - vn * n
+            vt_norm = vt.norm() + 1e-12
+            out = ti.max(0.0, vt_norm + friction * vn) / vt_norm * vt
+        return out
+
+    @ti.kernel
+    def grid_update(self, x0: ti.i32, y0: ti.i32, z0: ti.i32, x1: ti.i32, y1: ti.i32, z1: ti.i32):
+        floor_cell = 3
+        for I in ti.grouped(ti.ndrange((x0, x1), (y0, y1), (z0, z1))):
+            v = ti.Vector.zero(ti.f32, 3)
+            if self.grid_m[I] > 0:
+                v = self.grid_mv[I] / self.grid_m[I]
+                v[2] -= self.dt * self.gravity
+                q = I * self.dx
+                for f in ti.static(range(2)):
+                    sdf, n = self.finger_sdf(q, f)
+                    if sdf < 0.5 * self.dx:  # a half-cell contact band keeps particles off the surface
+                        v = self.finger_vel[f] + self.coulomb(v - self.finger_vel[f], n, self.finger_friction)
+                if I[2] < floor_cell:
+                    v = self.coulomb(v, ti.Vector([0.0, 0.0, 1.0]), self.floor_friction)
+                for d in ti.static(range(2)):  # side walls: free-slip
+                    if (I[d] < 3 and v[d] < 0) or (I[d] > self.n - 3 and v[d] > 0):
+                        v[d] = 0
+            self.grid_v[I] = v
+
+    @ti.kernel
+    def g2p(self):
+        inv_dx = 1.0 / self.dx
+        for p in self.x:
+            Xp = self.x[p] * inv_dx
+            base = ti.cast(Xp - 0.5, ti.i32)
+            fx = Xp - base
+            w = [0.5 * (1.5 - fx) ** 2, 0.75 - (fx - 1) ** 2, 0.5 * (fx - 0.5) ** 2]
+            new_v = ti.Vector.zero(ti.f32, 3)
+            new_C = ti.Matrix.zero(ti.f32, 3, 3)
+            for i, j, k in ti.static(ti.ndrange(3, 3, 3)):
+                offset = ti.Vector([i, j, k])
+                g_v = self.grid_v[base + offset]
+                weight = w[i][0] * w[j][1] * w[k][2]
+                new_v += weight * g_v
+                new_C += 4 * inv_dx * weight * g_v.outer_product(offset - fx)
+            self.v[p], self.C[p] = new_v, new_C
+            self.x[p] += self.dt * new_v
+        for f in range(2):
+            self.finger_pos[f] += self.dt * self.finger_vel[f]
+
+    # ---- images ------------------------------------------------------------------------------
+    def render(self) -> np.ndarray:
+        """Top-down orthographic RGB image, uint8 (S, S, 3), S = render.image_size (512)."""
+        return self.renderer.render()
