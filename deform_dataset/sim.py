@@ -323,24 +323,24 @@ class PlasticineSim:
 
     @ti.func
     def finger_sdf(self, q, f):
-        """Signed distance and outward normal of finger f (a vertical capped cylinder)."""
+        """Signed distance and outward normal of finger f (a vertical capped cylinder).
+
+        Inside the finger's height range the normal is always radial, even near the tip cap:
+        the fingers sweep sideways, and a cap normal there would let material slide in.
+        """
         foot = self.finger_pos[f]
-        radius, length = self.finger_radius, self.finger_length
         rel_xy = ti.Vector([q[0] - foot[0], q[1] - foot[1]])
         rho = rel_xy.norm() + 1e-9
-        d_rad = rho - radius
-        d_ax = ti.max(foot[2] - q[2], q[2] - (foot[2] + length))
+        d_rad = rho - self.finger_radius
+        d_ax = ti.max(foot[2] - q[2], q[2] - (foot[2] + self.finger_length))
         radial_n = ti.Vector([rel_xy[0] / rho, rel_xy[1] / rho, 0.0])
-        axial_n = ti.Vector([0.0, 0.0, 1.0 if q[2] > foot[2] + length / 2 else -1.0])
-        sdf = 0.0
-        n = radial_n
-        if d_rad > 0 and d_ax > 0:
+        axial_n = ti.Vector([0.0, 0.0, 1.0 if q[2] > foot[2] + self.finger_length / 2 else -1.0])
+        sdf, n = d_rad, radial_n
+        if d_ax > 0 and d_rad > 0:  # beyond an edge of a cap
             sdf = ti.sqrt(d_rad * d_rad + d_ax * d_ax)
             n = (d_rad * radial_n + d_ax * axial_n) / sdf
-        elif d_ax > d_rad:
+        elif d_ax > 0:  # straight above or below a cap
             sdf, n = d_ax, axial_n
-        else:
-            sdf = d_rad
         return sdf, n
 
     @ti.func

@@ -1,0 +1,142 @@
+"""deform-export end to end through the real LeRobotDataset, on a tiny configuration."""
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from deform_dataset.config import SimConfig
+from deform_dataset.export import ExportConfig, export
+from tests.sim_fixtures import tiny_render
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def tiny_export(root: Path, **overrides) -> ExportConfig:
+    return ExportConfig(root=root, repo_id="local/tiny", episodes=3, val_episodes=1, grips=2,
+                        sim=SimConfig(n_particles=1000, grid_size=32), render=tiny_render(), **overrides)
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    root = tmp_path_factory.mktemp("export") / "tiny"
+    cfg = tiny_export(root)
+    summary = export(cfg, command="deform-export --episodes=3 (test)")
+    return cfg, summary
+
+
+def test_grip_level_dataset_round_trip_with_history(exported):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    cfg, summary = exported
+    assert summary["grip_frames"] == 3 * 3 and summary["control_frames"] == 3 * (2 * 40 + 1)
+    ds = LeRobotDataset("local/tiny", root=cfg.root, video_backend="pyav",
+                        delta_timestamps={"observation.images.top": [-2, -1, 0, 1], "action": [-2, -1, 0]})
+    assert ds.meta.total_episodes == 3 and len(ds) == 9 and ds.fps == 1
+    assert ds.meta.info.splits == {"train": "0:2", "val": "2:3"}
+    assert ds.features["action"]["names"] == ["x", "y", "z", "r"]
+    sample = ds[3]  # first frame of episode 1: the history is padding
+    assert sample["observation.images.top"].shape == (4, 3, 224, 224)
+    assert sample["observation.images.top_is_pad"].tolist() == [True, True, False, False]
+    last = ds[5]  # last frame of episode 1: the +1 target lies beyond the episode
+    assert last["observation.images.top_is_pad"].tolist() == [False, False, False, True]
+    particles = np.load(cfg.root / "particles" / "episode_000001.npz")
+    assert particles["positions"].shape == (3, 1000, 3) and particles["positions"].dtype == np.float32
+    assert particles["actions"].shape == (2, 4)
+    # The dataset's actions are the grips that moved those particles.
+    assert np.allclose(ds[3]["action"][-1].numpy(), particles["actions"][0])
+    assert np.allclose(ds[4]["action"][-1].numpy(), particles["actions"][1])
+    # Grip-level frames are the control-rate frames at the grip boundaries.
+    frames = LeRobotDataset("local/tiny_frames", root=cfg.frames_root, video_backend="pyav")
+    assert frames.fps == 13 and len(frames) == 3 * 81
+    grip_img = LeRobotDataset("local/tiny", root=cfg.root, video_backend="pyav")[4]["observation.images.top"]
+    frame_img = frames[81 + 40]["observation.images.top"]
+    assert (grip_img - frame_img).abs().mean() < 0.02  # equal up to video compression
+
+
+def test_card_and_simulator_metadata(exported):
+    cfg, _ = exported
+    card = (cfg.root / "README.md").read_text()
+    for needed in ("observation.images.top", "metres", "deform-export --episodes=3 (test)", "E = 5000.0 Pa", "{\"train\": \"0:2\""):
+        assert needed in card, needed
+    assert "{{" not in card
+    meta = json.loads((cfg.root / "meta" / "deform_sim.json").read_text())
+    assert meta["export"]["sim"]["n_particles"] == 1000
+
+
+def test_lerobot_dataset_viz_saves_a_recording(exported, tmp_path):
+    cfg, _ = exported
+    viz = Path(sys.executable).with_name("lerobot-dataset-viz")
+    subprocess.run([str(viz), "--repo-id", "local/tiny", "--root", str(cfg.root), "--episode-index", "0",
+                    "--save", "1", "--output-dir", str(tmp_path), "--num-workers", "0"],
+                   check=True, capture_output=True, timeout=300)
+    rrds = list(tmp_path.glob("*.rrd"))
+    assert rrds and rrds[0].stat().st_size > 10_000
+
+
+def test_two_workers_give_the_same_bytes_as_one(exported, tmp_path):
+    cfg, _ = exported
+    other = tiny_export(tmp_path / "par", workers=2, frames=False)
+    export(other)
+    for i in range(3):
+        a = np.load(cfg.root / "particles" / f"episode_{i:06d}.npz")
+        b = np.load(other.root / "particles" / f"episode_{i:06d}.npz")
+        assert np.array_equal(a["positions"], b["positions"]) and np.array_equal(a["actions"], b["actions"])
+    data = lambda root: pd.read_parquet(root / "data" / "chunk-000" / "file-000.parquet")
+    pd.testing.assert_frame_equal(data(cfg.root), data(other.root))
+
+
+def test_existing_root_is_refused_and_left_untouched(exported):
+    cfg, _ = exported
+    before = sorted(p.name for p in cfg.root.iterdir())
+    with pytest.raises(FileExistsError, match=r"--root=.*tiny exists and is not empty; pass --overwrite=true"):
+        export(tiny_export(cfg.root))
+    assert sorted(p.name for p in cfg.root.iterdir()) == before
+
+
+def test_interrupted_export_leaves_no_dataset_and_resumes(tmp_path, monkeypatch):
+    import deform_dataset.export as ex
+
+    cfg = tiny_export(tmp_path / "ds", frames=False)
+    cfg.episodes, cfg.val_episodes = 2, 0
+
+    def crash(*args, **kwargs):
+        raise KeyboardInterrupt("simulated interruption while writing")
+
+    monkeypatch.setattr(ex, "write_card", crash)
+    with pytest.raises(KeyboardInterrupt):
+        export(cfg)
+    assert not cfg.root.exists()  # nothing LeRobotDataset could mistake for a complete dataset
+    assert len(list((cfg.staging / "episodes").glob("*.npz"))) == 2  # simulated work is kept
+    monkeypatch.undo()
+    cfg2 = tiny_export(tmp_path / "ds", frames=False)
+    cfg2.episodes, cfg2.val_episodes = 2, 0
+    summary = export(cfg2)
+    assert summary["episodes"] == 2 and (cfg.root / "meta" / "info.json").exists()
+    assert not cfg.staging.exists()
+
+
+def test_bad_inputs_are_refused_and_leave_nothing(tmp_path):
+    blocker = tmp_path / "a_file"
+    blocker.write_text("not a folder")
+    with pytest.raises(PermissionError, match="cannot create"):
+        export(tiny_export(blocker / "ds"))
+    with pytest.raises(ValueError, match="n_particles=0"):
+        export(ExportConfig(root=tmp_path / "zero", sim=SimConfig(n_particles=0)))
+    with pytest.raises(ValueError, match="unstable"):
+        export(ExportConfig(root=tmp_path / "dt", sim=SimConfig(dt=1.0)))
+    with pytest.raises(ValueError, match="--val_episodes=5"):
+        export(ExportConfig(root=tmp_path / "val", episodes=5, val_episodes=5))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a_file"]
+
+
+def test_cli_reports_errors_without_a_traceback(tmp_path):
+    exe = Path(sys.executable).with_name("deform-export")
+    out = subprocess.run([str(exe), f"--root={tmp_path / 'x'}", "--sim.n_particles=0"], capture_output=True, text=True)
+    assert out.returncode != 0
+    assert "deform-export: error: sim.n_particles=0" in out.stderr and "Traceback" not in out.stderr

@@ -1,0 +1,165 @@
+"""Physics of the plasticine simulator, on a small configuration."""
+
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from deform_dataset.config import GripConfig, MaterialConfig, SimConfig
+from deform_dataset.episodes import extent_along, sample_grip, simulate_episode
+from deform_dataset.sim import ActionOutOfRange, GripAction, PlasticineSim, SimulationError
+from tests.sim_fixtures import small_sim, tiny_render
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture(scope="module")
+def sim():
+    return PlasticineSim(small_sim(), render=tiny_render())
+
+
+def strip_extent(points, action: GripAction) -> float:
+    """Extent along the grip axis of the material between the fingers (a 2 cm strip, above the tips)."""
+    axis = np.array([math.cos(action.r), math.sin(action.r)])
+    rel = points[:, :2] - (action.x, action.y)
+    across = np.abs(rel @ np.array([-axis[1], axis[0]]))
+    near = (across < 0.01) & (points[:, 2] > action.z + 0.02)
+    return float(np.ptp(rel[near] @ axis))
+
+
+def test_grid_mass_equals_particle_mass(sim):
+    sim.reset()
+    lo, hi = sim.active_box("test")
+    sim.sort_into_tiles()
+    sim.clear_grid(*lo.tolist(), *hi.tolist())
+    for colour, n in enumerate(sim.sort_into_tiles()):
+        if n:
+            sim.p2g(colour, n)
+    # Each particle's B-spline weights sum to 1, so the grid holds exactly N particle masses.
+    assert sim.grid_m.to_numpy().sum() == pytest.approx(sim.cfg.n_particles, rel=1e-4)
+
+
+def test_cube_at_rest_keeps_its_shape(sim):
+    sim.reset()
+    start = sim.particles()
+    for _ in range(20):
+        sim.env_step("rest")
+    moved = np.linalg.norm(sim.particles() - start, axis=1)
+    assert len(sim.particles()) == sim.cfg.n_particles
+    assert moved.mean() < 1e-3 and moved.max() < 0.25 * sim.dx, (moved.mean(), moved.max())
+
+
+def test_grip_squeezes_along_the_axis_spreads_across_and_stays(sim):
+    sim.reset()
+    action = GripAction(0.01, -0.005, 0.02, 0.4)
+    before = sim.particles()
+    closed = {}
+    sim.grip(action, on_step=lambda s: closed.setdefault("strip", strip_extent(sim.particles(), action))
+             if s == sim.grip_cfg.close_steps - 1 else None)
+    after = sim.particles()
+    strip_before, strip_after = strip_extent(before, action), strip_extent(after, action)
+    assert strip_after < 0.6 * strip_before, (strip_before, strip_after)  # squeezed between the fingers
+    _, across_before = extent_along(before, action.r)
+    _, across_after = extent_along(after, action.r)
+    assert across_after > across_before + 0.01  # material flows out sideways
+    # Plastic: once the fingers open, at most a little of the squeeze springs back.
+    squeeze = strip_before - closed["strip"]
+    assert strip_after - closed["strip"] < 0.15 * squeeze, (closed["strip"], strip_after)
+
+
+def test_fingers_never_end_inside_the_material(sim):
+    sim.reset()
+    rng = np.random.default_rng(3)
+    worst = []
+
+    def deepest_penetration(_step):
+        centres, radius, length = sim.finger_cylinders()
+        p = sim.particles()
+        for c in centres:
+            # Contact is resolved on grid nodes: within a cell of the fingertip's edge the geometry
+            # is blurred, and material the tip passes over may sit at the tip's own height.
+            inside_height = (p[:, 2] > c[2] - length / 2 + sim.dx) & (p[:, 2] < c[2] + length / 2)
+            radial = np.linalg.norm(p[:, :2] - c[:2], axis=1)
+            worst.append(float(np.max(np.where(inside_height, radius - radial, -1.0))))
+
+    for _ in range(2):
+        sim.grip(sample_grip(rng, sim.grip_cfg), on_step=deepest_penetration)
+    # Contact acts on grid nodes, so particles may graze the surface by a fraction of a cell.
+    assert max(worst) < 0.5 * sim.dx, max(worst)
+
+
+def test_training_distribution_nearly_always_squeezes(sim):
+    rng = np.random.default_rng(0)
+    moved = []
+    for _ in range(4):
+        sim.reset()
+        start = sim.particles()
+        sim.grip(sample_grip(rng, sim.grip_cfg))
+        moved.append(np.linalg.norm(sim.particles() - start, axis=1).mean())
+    assert min(moved) > 2e-3, moved  # every grip displaced the material by millimetres on average
+
+
+def test_same_seed_gives_identical_particles_in_one_process(sim):
+    a = simulate_episode(sim, seed=11, grips=1, render=tiny_render())
+    b = simulate_episode(sim, seed=11, grips=1, render=tiny_render())
+    assert np.array_equal(a.particles, b.particles) and np.array_equal(a.frame_images, b.frame_images)
+    c = simulate_episode(sim, seed=12, grips=1, render=tiny_render())
+    assert not np.array_equal(a.particles, c.particles)
+
+
+def test_bit_identical_across_processes_and_thread_counts():
+    run = lambda threads: subprocess.run([sys.executable, "-m", "tests.sim_hash", str(threads)], cwd=REPO,
+                                         capture_output=True, text=True, check=True).stdout.split()[-1]
+    one, two, one_again = run(1), run(2), run(1)
+    assert one == one_again
+    assert one == two
+
+
+def test_action_outside_the_workspace_is_refused(sim):
+    with pytest.raises(ActionOutOfRange, match=r"grip x=0\.3 is outside the workspace.*y in"):
+        sim.grip([0.3, 0.0, 0.02, 0.0], where="episode 0 grip 0")
+    with pytest.raises(ActionOutOfRange, match="z=nan"):
+        sim.grip([0.0, 0.0, float("nan"), 0.0])
+    with pytest.raises(ActionOutOfRange, match=r"shape \(3,\)"):
+        sim.grip([0.0, 0.0, 0.02])
+
+
+def test_nan_and_escaping_particles_raise_with_the_episode_and_grip(sim):
+    sim.reset()
+    sim.x[0] = [float("nan")] * 3
+    with pytest.raises(SimulationError, match="episode 7 grip 1.*NaN"):
+        sim.grip([0.0, 0.0, 0.02, 0.0], where="episode 7 grip 1")
+    sim.reset()
+    sim.x[5] = [0.999, 0.5, 0.5]
+    with pytest.raises(SimulationError, match="episode 2 grip 0.*left the domain"):
+        sim.grip([0.0, 0.0, 0.02, 0.0], where="episode 2 grip 0")
+    sim.reset()
+
+
+def test_bad_configurations_are_refused_with_the_limit():
+    cfg = SimConfig(dt=1e-3)
+    with pytest.raises(ValueError, match=r"sim.dt=0.001 is unstable.*<= 0.9\*dx/c_p = 0.000189"):
+        cfg.validate()
+    with pytest.raises(ValueError, match="n_particles=0"):
+        SimConfig(n_particles=0).validate()
+    with pytest.raises(ValueError, match="poisson_ratio=0.5"):
+        SimConfig(material=MaterialConfig(poisson_ratio=0.5)).validate()
+    assert SimConfig().resolved_dt < SimConfig().dt_limit
+    # Stiffer material, smaller limit: dt follows the stability rule, not a constant.
+    assert SimConfig(material=MaterialConfig(youngs_modulus=2e4)).dt_limit == pytest.approx(SimConfig().dt_limit / 2)
+
+
+def test_render_shows_plasticine_fingers_and_floor(sim):
+    sim.reset()
+    sim.set_fingers((0.0, 0.0, 0.02, 0.0, 0.3))
+    img = sim.render()
+    assert img.shape == (256, 256, 3) and img.dtype == np.uint8
+    centre, corner = img[128, 128].astype(int), img[5, 5].astype(int)
+    assert centre[0] > 150 and centre[2] < 100  # yellow cube in the middle
+    assert abs(corner[0] - corner[2]) < 20  # grey floor
+    finger = img[128, int(128 + 0.15 / 0.5 * 256)].astype(int)  # finger at x = +0.15 m
+    assert finger.max() < 90
+    sim.park_fingers()
