@@ -39,7 +39,7 @@ def test_grid_mass_equals_particle_mass(sim):
         if n:
             sim.p2g(colour, n)
     # Each particle's B-spline weights sum to 1, so the grid holds exactly N particle masses.
-    assert sim.grid_m.to_numpy().sum() == pytest.approx(sim.cfg.n_particles, rel=1e-4)
+    assert sim.grid_mm.to_numpy()[..., 3].sum() == pytest.approx(sim.cfg.n_particles, rel=1e-4)
 
 
 def test_cube_at_rest_keeps_its_shape(sim):
