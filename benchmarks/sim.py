@@ -1,0 +1,111 @@
+"""Simulator throughput on this machine. Prints, at the default configuration (10k particles,
+64^3 grid): us per particle per substep at 1 and 2 threads for deform-wm's simulator and the
+straightforward baseline (benchmarks/baseline_mpm.py) in the same run, seconds per grip,
+render ms per frame, and the wall time of the full default export (skip with --skip_export).
+
+    .venv/bin/python benchmarks/sim.py [--skip_export] [--repeats 3]
+"""
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def measure(threads: int, which: str, steps: int) -> dict:
+    """One process per measurement: Taichi's thread count is fixed at ti.init."""
+    import numpy as np
+    import taichi as ti
+
+    from deform_dataset.config import SimConfig
+    from deform_dataset.render import downsample
+    from deform_dataset.sim import PlasticineSim, init_taichi
+
+    cfg = SimConfig(num_threads=threads)
+    init_taichi("cpu", threads)
+    out = {"threads": threads, "impl": which, "n_particles": cfg.n_particles, "grid": cfg.grid_size}
+    if which == "baseline":
+        sys.path.insert(0, str(REPO / "benchmarks"))
+        from baseline_mpm import BaselineP2G
+
+        sim = PlasticineSim(cfg)  # only for the same initial particles
+        base = BaselineP2G(cfg, sim.initial_positions())
+        base.substep()
+        ti.sync()
+        t = time.perf_counter()
+        for _ in range(steps * cfg.substeps):
+            base.substep()
+        ti.sync()
+        out["us_per_particle_substep"] = (time.perf_counter() - t) / (steps * cfg.substeps) / cfg.n_particles * 1e6
+        return out
+    sim = PlasticineSim(cfg)
+    sim.env_step()
+    t = time.perf_counter()
+    for _ in range(steps):
+        sim.env_step()
+    ti.sync()
+    out["us_per_particle_substep"] = (time.perf_counter() - t) / (steps * cfg.substeps) / cfg.n_particles * 1e6
+    sim.reset()
+    t = time.perf_counter()
+    sim.grip([0.0, 0.0, 0.02, 0.3])
+    out["s_per_grip"] = time.perf_counter() - t
+    sim.render()
+    t = time.perf_counter()
+    for _ in range(20):
+        downsample(sim.render(), 224)
+    out["render_ms"] = (time.perf_counter() - t) / 20 * 1e3
+    return out
+
+
+def run_child(threads: int, which: str, steps: int) -> dict:
+    res = subprocess.run([sys.executable, __file__, "--child", which, str(threads), str(steps)], cwd=REPO,
+                         capture_output=True, text=True, check=True)
+    return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--skip_export", action="store_true")
+    ap.add_argument("--steps", type=int, default=10, help="env steps (x20 substeps) per timing")
+    ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--child", nargs=3)
+    args = ap.parse_args()
+    if args.child:
+        which, threads, steps = args.child
+        print(json.dumps(measure(int(threads), which, int(steps))))
+        return
+    print(f"machine: {os.cpu_count()} cores; default config: 10,000 particles, 64^3 grid, 20 substeps/step")
+    rows = {}
+    for rep in range(args.repeats):  # interleaved, so load changes hit both implementations alike
+        for threads in (1, 2):
+            for which in ("baseline", "deform_wm"):
+                r = run_child(threads, which, args.steps)
+                rows.setdefault((which, threads), []).append(r)
+    print(f"\n{'implementation':<44}{'threads':>8}{'us/particle/substep (best)':>30}")
+    for (which, threads), rs in rows.items():
+        best = min(r["us_per_particle_substep"] for r in rs)
+        name = "baseline (atomics, ti.svd, full grid)" if which == "baseline" else "deform_wm (coloured tiles, warm SVD)"
+        print(f"{name:<44}{threads:>8}{best:>30.3f}")
+    ours = rows[("deform_wm", 1)]
+    print(f"\nseconds per simulated grip (40 env steps, 1 thread): {min(r['s_per_grip'] for r in ours):.2f}")
+    print(f"render 512^2 + downsample to 224 (1 thread): {min(r['render_ms'] for r in ours):.1f} ms per frame")
+    if not args.skip_export:
+        out = Path(tempfile.mkdtemp()) / "bench_export"
+        t = time.time()
+        subprocess.run([str(Path(sys.executable).with_name("deform-export")), f"--root={out}", "--workers=2"],
+                       check=True, env={**os.environ, "HF_HUB_OFFLINE": "1", "SVT_LOG": "1"},
+                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        print(f"full default export (60 episodes x 3 grips, both datasets, videos, particles, --workers=2): "
+              f"{time.time() - t:.0f} s")
+        shutil.rmtree(out.parent)
+
+
+if __name__ == "__main__":
+    main()
