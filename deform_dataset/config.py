@@ -54,7 +54,10 @@ class SimConfig:
     material: MaterialConfig = field(default_factory=MaterialConfig)
     cube_size: float = 0.2  # m, side of the initial cube
     gravity: float = 9.81  # m/s^2
-    floor_friction: float = 0.5  # Coulomb coefficient of the floor
+    # Coulomb coefficient of the floor; >= 10 is sticky (PlasticineLab's convention). Sticky by
+    # default: grips last 0.1 s of simulated time, so a slippery floor lets the momentum they
+    # give carry the cube ~7 cm per grip, where real plasticine squeezed slowly stays put.
+    floor_friction: float = 10.0
     finger_friction: float = 0.3  # Coulomb coefficient of the fingers
     particle_seed: int = 0  # the initial cube's particle sampling: the same in every episode
     arch: str = "cpu"  # "cpu" or "cuda"; never ti.gpu (it picks slow software Vulkan here)

@@ -19,6 +19,7 @@ import taichi as ti
 
 from deform_dataset.config import GripConfig, RenderConfig, SimConfig
 
+STICKY = 10.0  # floor friction >= this means no slip at all (PlasticineLab's convention)
 TILE = 4  # cells per tile side: same-colour tiles must be > 3 cells apart (stencil 3 + 1 cell of drift)
 
 
@@ -54,7 +55,8 @@ class GripAction:
     def validate(self, grip: GripConfig, where: str = "") -> None:
         for name, (lo, hi) in grip.ranges.items():
             value = getattr(self, name)
-            if not (math.isfinite(value) and lo <= value <= hi):
+            # 1e-6 of slack: a float32 round trip of a bound (r = pi/2) must stay inside.
+            if not (math.isfinite(value) and lo - 1e-6 <= value <= hi + 1e-6):
                 raise ActionOutOfRange(
                     f"{where + ': ' if where else ''}grip {name}={value!r} is outside the workspace "
                     f"[{lo:.4g}, {hi:.4g}]; allowed ranges: "
@@ -414,8 +416,11 @@ class PlasticineSim:
                     sdf, n = self.finger_sdf(q, f)
                     if sdf < 0.5 * self.dx:  # a half-cell contact band keeps particles off the surface
                         v = self.finger_vel[f] + self.coulomb(v - self.finger_vel[f], n, self.finger_friction)
-                if I[2] < floor_cell:
-                    v = self.coulomb(v, ti.Vector([0.0, 0.0, 1.0]), self.floor_friction)
+                if I[2] <= floor_cell:  # the node on the floor plane too: else the floor grips particles with only 1/8 of their weight
+                    if ti.static(self.floor_friction >= STICKY):
+                        v = ti.Vector.zero(ti.f32, 3)
+                    else:
+                        v = self.coulomb(v, ti.Vector([0.0, 0.0, 1.0]), self.floor_friction)
                 for d in ti.static(range(2)):  # side walls: free-slip
                     if (I[d] < 3 and v[d] < 0) or (I[d] > self.n - 3 and v[d] > 0):
                         v[d] = 0
