@@ -1,0 +1,115 @@
+"""gymnasium env: reach a goal shape by gripping plasticine, one grip per step."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+
+GYM_ID = "gym_deform_grip/DeformGrip-v0"
+# Mean-L2 Chamfer (sum of the two directional means, metres) under which a goal counts as reached.
+# Reference scale (notes/simulator.md): two samplings of the same 10k cube differ by ~0.010 and
+# three grips move the cube ~0.030 from its start; 0.02 asks for clearly more than half the way.
+DEFAULT_SUCCESS_THRESHOLD = 0.02
+
+
+class DeformGripEnv(gym.Env):
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 1}
+
+    def __init__(self, goals_path: str | None = None, dataset_root: str | None = None,
+                 sim_overrides: dict | None = None, goals_num: int = 5, goals_min_grips: int = 4,
+                 goals_max_grips: int = 6, success_threshold: float = DEFAULT_SUCCESS_THRESHOLD,
+                 max_episode_steps: int = 3, render_mode: str = "rgb_array"):
+        from deform_dataset.config import GripConfig, RenderConfig, SimConfig
+
+        from eval.goals import GoalSet
+        from eval.rollout import config_from_dict, read_dataset_sim_json
+
+        self.goal_set = GoalSet.load(goals_path) if goals_path else None
+        if dataset_root:
+            meta = read_dataset_sim_json(dataset_root)
+            if meta is None:
+                raise FileNotFoundError(f"env.dataset_root={dataset_root}: no meta/deform_sim.json there")
+            base = meta
+        elif self.goal_set is not None:
+            base = {"sim": self.goal_set.sim, "grip": self.goal_set.grip, "render": self.goal_set.render}
+        else:
+            base = {}
+        self.sim_cfg = config_from_dict(SimConfig, base.get("sim", {}), "sim")
+        self.grip_cfg = config_from_dict(GripConfig, base.get("grip", {}), "grip")
+        self.render_cfg = config_from_dict(RenderConfig, base.get("render", {}), "render")
+        for key, value in (sim_overrides or {}).items():
+            if value is not None:
+                setattr(self.sim_cfg, key, value)
+        if self.goal_set is not None:
+            self.goal_set.check_compatible(self.sim_cfg, self.grip_cfg, self.render_cfg, str(goals_path))
+        self.goal_spec = (goals_num, goals_min_grips, goals_max_grips)
+        self.success_threshold = float(success_threshold)
+        self._max_episode_steps = int(max_episode_steps)
+        self.render_mode = render_mode
+        self.task = "DeformGrip-v0"
+        self.task_description = "squeeze the plasticine cube into the goal shape"
+        s = self.render_cfg.out_size
+        lo = np.array([r[0] for r in self.grip_cfg.ranges.values()], np.float32)
+        hi = np.array([r[1] for r in self.grip_cfg.ranges.values()], np.float32)
+        self.action_space = gym.spaces.Box(lo, hi, dtype=np.float32)
+        img = gym.spaces.Box(0, 255, (s, s, 3), dtype=np.uint8)
+        self.observation_space = gym.spaces.Dict({
+            "pixels": gym.spaces.Dict({"top": img, "goal": img}),
+            "agent_pos": gym.spaces.Box(-np.inf, np.inf, (5,), dtype=np.float32),
+        })
+        self.sim = None
+        self.goal = None
+        self._steps = 0
+        self._image = None
+
+    def _ensure_sim(self) -> None:
+        if self.sim is not None:
+            return
+        from deform_dataset.sim import PlasticineSim
+
+        from eval.goals import make_goal_set
+
+        self.sim = PlasticineSim(self.sim_cfg, self.grip_cfg, self.render_cfg)
+        if self.goal_set is None:  # no saved set: make the default held-out goals once
+            n, lo, hi = self.goal_spec
+            self.goal_set = make_goal_set(self.sim, self.sim_cfg, self.grip_cfg, self.render_cfg, n, lo, hi)
+
+    def _obs(self) -> dict:
+        return {"pixels": {"top": self._image, "goal": self.goal.image_224},
+                "agent_pos": self.sim.gripper_state().astype(np.float32)}
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        from eval.rollout import start_rollout
+
+        self._ensure_sim()
+        # Episode seed -> goal: lerobot-eval seeds episode i with start_seed + i, so consecutive
+        # episodes walk through the goal set.
+        k = (seed if seed is not None else int(self.np_random.integers(1 << 30))) % len(self.goal_set)
+        self.goal = self.goal_set.goals[k]
+        ro = start_rollout(self.sim, self.goal, self.render_cfg.out_size)
+        self._image, self._steps = ro.start_image, 0
+        return self._obs(), {"goal_index": k, "is_success": False, **ro.start_metrics}
+
+    def step(self, action):
+        from eval.rollout import execute_grip
+
+        rec = execute_grip(self.sim, action, self.goal, self.render_cfg.out_size,
+                           where=f"lerobot env, goal {self.goal.index}, grip {self._steps + 1}")
+        self._image, self._steps = rec.image, self._steps + 1
+        success = rec.metrics["chamfer_l2"] < self.success_threshold
+        truncated = self._steps >= self._max_episode_steps and not success
+        info = {"is_success": bool(success), "goal_index": self.goal.index, **rec.metrics}
+        return self._obs(), -float(rec.metrics["chamfer_l2"]), bool(success), bool(truncated), info
+
+    def render(self) -> np.ndarray:
+        """Current top-down image beside the goal image (what lerobot-eval writes into its videos)."""
+        return np.concatenate([self._image, self.goal.image_224], axis=1)
+
+    def close(self) -> None:
+        self.sim = None
+
+
+def register() -> None:
+    if GYM_ID not in gym.registry:
+        gym.register(id=GYM_ID, entry_point="eval.lerobot_env.env:DeformGripEnv")

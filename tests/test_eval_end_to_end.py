@@ -1,0 +1,171 @@
+"""deform-eval end to end on a tiny simulator (1000 particles, 32^3 grid), 2 goals, an
+untrained tiny checkpoint with CEM 4 x 2; and the clear errors on bad input."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import rerun_cli
+from tests.test_eval_helpers import TINY_SIM_FLAGS, make_tiny_checkpoint, shared_goal_set
+
+from eval.evaluate import run_cli as main
+
+RERUN_BIN = Path(rerun_cli.__file__).parent / "rerun"
+METHODS = ["deform_wm[learned]", "noop", "random", "replay"]
+
+
+@pytest.fixture(scope="module")
+def artefacts(tmp_path_factory):
+    base = tmp_path_factory.mktemp("eval_e2e")
+    goals, _ = shared_goal_set(tmp_path_factory)
+    ckpt = make_tiny_checkpoint(base / "run")
+    (ckpt / "README.md").write_text("# tiny\n\n## Evaluation\n\n{{evaluation}}\n\n## Training\n\nkeep me\n")
+    return base, goals, ckpt
+
+
+@pytest.fixture(scope="module")
+def open_loop(artefacts):
+    base, goals, ckpt = artefacts
+    out = base / "out"
+    results = main([f"--policy.path={ckpt.parent}", f"--goals.path={goals}", f"--output_dir={out}",
+                    "--random.draws=2", "--plan.horizon=1"])
+    return out, results
+
+
+def test_results_json(open_loop, artefacts):
+    out, _ = open_loop
+    r = json.loads((out / "results.json").read_text())
+    assert list(r["methods"]) == METHODS
+    assert r["config"]["sim"]["n_particles"] == 1000 and r["config"]["settings_source"] == "goal set"
+    assert r["goal_set"]["seeds"] == [1_000_000, 1_000_001] and r["goal_set"]["num_grips"] == [2, 2]
+    for name, m in r["methods"].items():
+        assert len(m["per_goal"]) == 2
+        for key in ("chamfer_sq", "chamfer_l2", "image_mse"):
+            assert m["mean"][key] == pytest.approx(np.mean([g[key] for g in m["per_goal"]]))
+            assert m["std"][key] == pytest.approx(np.std([g[key] for g in m["per_goal"]]))
+    wm, noop, rnd, replay = (r["methods"][n] for n in METHODS)
+    assert replay["mean"]["chamfer_l2"] < 1e-9 and replay["mean"]["image_mse"] < 1e-12  # deterministic simulator
+    assert noop["mean"]["chamfer_l2"] > 1e-3 and all(g["actions"] == [] for g in noop["per_goal"])
+    assert all(len(g["draws"]) == 2 for g in rnd["per_goal"])
+    assert rnd["per_goal"][0]["chamfer_l2"] == pytest.approx(np.mean([d["chamfer_l2"] for d in rnd["per_goal"][0]["draws"]]))
+    assert all(len(g["actions"]) == 1 for g in wm["per_goal"])
+    assert all(len(g["actions"]) == 2 for g in replay["per_goal"])  # the goal's own 2 grips
+    assert wm["mean"]["plan_time_s"] > 0 and wm["mean"]["final_latent_cost"] is not None
+    assert wm["cem"] == {"samples": 4, "iterations": 2, "elites": 2, "horizon": 1}
+    # Nearest-neighbour distances are far below 1 m, so d^2 < d: the squared form is the smaller one.
+    assert 0 < noop["mean"]["chamfer_sq"] < noop["mean"]["chamfer_l2"]
+
+
+def test_report_files(open_loop):
+    out, _ = open_loop
+    md = (out / "results.md").read_text()
+    for name in METHODS:
+        assert f"| {name} |" in md
+    assert "paper: learned embeddings" in md
+    png = out / "results.png"
+    assert png.stat().st_size > 20_000
+    assert not [p.name for p in out.iterdir() if p.name.startswith(".")]  # no temp files left
+
+
+def test_recording(open_loop):
+    out, _ = open_loop
+    rrd = out / "rollouts.rrd"
+    assert subprocess.run([str(RERUN_BIN), "rrd", "verify", str(rrd)], capture_output=True, timeout=60).returncode == 0
+    from rerun.experimental import RrdReader
+
+    paths = {str(c.entity_path) for c in RrdReader(rrd).stream()}
+    for m in ("deform_wm_learned_", "noop", "random", "replay"):
+        for k in range(2):
+            assert f"/{m}/goal_{k}/camera" in paths and f"/{m}/goal_{k}/world/goal_particles" in paths
+    assert "/deform_wm_learned_/goal_0/plan/grip_1/cem_cost" in paths
+    assert "/deform_wm_learned_/goal_1/world/fingers" in paths
+
+
+def test_model_card_section(open_loop, artefacts):
+    _, _, ckpt = artefacts
+    card = (ckpt / "README.md").read_text()
+    assert "{{evaluation}}" not in card and "| deform_wm[learned] |" in card and "keep me" in card
+
+
+def test_mpc(artefacts):
+    base, goals, ckpt = artefacts
+    out = base / "mpc"
+    r = main([f"--policy.path={ckpt}", f"--goals.path={goals}", f"--output_dir={out}", "--mpc=true",
+              "--baselines=false", "--plan.horizon=2", "--update_cards=false"])
+    assert list(r["methods"]) == ["deform_wm[learned]"] and r["config"]["mpc"] is True
+    assert all(len(g["actions"]) == 2 for g in r["methods"]["deform_wm[learned]"]["per_goal"])
+    from rerun.experimental import RrdReader
+
+    paths = {str(c.entity_path) for c in RrdReader(out / "rollouts.rrd").stream()}
+    assert {"/deform_wm_learned_/goal_0/plan/grip_1/cem_cost", "/deform_wm_learned_/goal_0/plan/grip_2/cem_cost"} <= paths
+
+
+def test_method_names_for_several_checkpoints():
+    from types import SimpleNamespace
+
+    from eval.evaluate import method_names
+
+    pol = lambda enc: SimpleNamespace(config=SimpleNamespace(encoder=enc))  # noqa: E731
+    a = Path("/o/learned/checkpoints/000100/pretrained_model")
+    b = Path("/o/dinov2/checkpoints/000100/pretrained_model")
+    assert method_names([a, b], [pol("learned"), pol("dinov2")]) == ["deform_wm[learned]", "deform_wm[dinov2]"]
+    assert method_names([a, b], [pol("learned"), pol("learned")]) == ["deform_wm[learned]@learned", "deform_wm[learned]@dinov2"]
+
+
+def test_several_policy_path_flags_are_joined():
+    from eval.evaluate import parse_args, split_policy_paths
+
+    args, flags = parse_args(["--policy.path=a", "--policy.path=b,c", "--sim.n_particles=7"])
+    assert split_policy_paths(args) == ["a", "b", "c"] and args.sim.n_particles == 7 and "sim.n_particles" in flags
+
+
+# ---- bad input ------------------------------------------------------------------------------
+def test_missing_checkpoint(tmp_path, artefacts):
+    _, goals, _ = artefacts
+    with pytest.raises(FileNotFoundError, match=r"--policy.path=.*nope: no checkpoint there"):
+        main([f"--policy.path={tmp_path / 'nope'}", f"--goals.path={goals}", f"--output_dir={tmp_path / 'o'}"])
+
+
+def test_goal_set_with_other_particle_count(tmp_path, artefacts):
+    _, goals, ckpt = artefacts
+    with pytest.raises(ValueError, match=r"sim.n_particles: goal set has 1000, evaluation has 2000"):
+        main([f"--policy.path={ckpt}", f"--goals.path={goals}", f"--output_dir={tmp_path / 'o'}",
+              "--sim.n_particles=2000"])
+
+
+def test_goal_flags_contradicting_the_goal_set(tmp_path, artefacts):
+    _, goals, ckpt = artefacts
+    with pytest.raises(ValueError, match=r"--goals.num=5 but the goal set .* has num=2"):
+        main([f"--policy.path={ckpt}", f"--goals.path={goals}", f"--output_dir={tmp_path / 'o'}", "--goals.num=5"])
+
+
+def test_policy_trained_on_other_image_size(tmp_path, artefacts):
+    _, goals, _ = artefacts
+    ckpt112 = make_tiny_checkpoint(tmp_path / "run112", image_size=112)
+    with pytest.raises(ValueError, match=r"trained on 112px images .* renders 224px"):
+        main([f"--policy.path={ckpt112}", f"--goals.path={goals}", f"--output_dir={tmp_path / 'o'}"])
+
+
+def test_flag_contradicting_training_dataset(tmp_path, artefacts):
+    _, goals, ckpt = artefacts
+    import shutil
+
+    ck = tmp_path / "ck" / "pretrained_model"
+    shutil.copytree(ckpt, ck)
+    root = tmp_path / "dataset"
+    (root / "meta").mkdir(parents=True)
+    (root / "meta" / "deform_sim.json").write_text(json.dumps(
+        {"export": {"sim": {"n_particles": 1000, "grid_size": 32}, "grip": {}, "render": {}}}))
+    (ck / "train_config.json").write_text(json.dumps({"dataset": {"root": str(root)}}))
+    with pytest.raises(ValueError, match=r"--sim.grid_size=48 contradicts the training dataset"):
+        main([f"--policy.path={ck}", f"--goals.path={goals}", f"--output_dir={tmp_path / 'o'}", "--sim.grid_size=48"])
+
+
+def test_console_script_reports_missing_checkpoint(tmp_path):
+    exe = Path(sys.executable).with_name("deform-eval")
+    proc = subprocess.run([str(exe), f"--policy.path={tmp_path / 'missing'}", f"--output_dir={tmp_path / 'o'}",
+                           *TINY_SIM_FLAGS], capture_output=True, text=True, timeout=120)
+    assert proc.returncode != 0 and "no checkpoint there" in proc.stderr
