@@ -1,0 +1,134 @@
+"""Throughput of the deform_wm world model at the paper's size on this machine.
+
+Prints: a large matmul's GFLOP/s (fp32, bf16) as the ceiling; the train-step time at
+batch 8 over 3 x 196 tokens, 6 layers x 384 (fp32 vs bf16 autocast); one CEM plan
+(16 samples x 20 iterations, T = 3) fp32 vs bf16, all samples batched vs one sample per
+forward (slow variants are timed over fewer iterations and extrapolated, marked "~"); and
+several goals planned in one call. Achieved GFLOP/s use analytic FLOP counts (2 x MACs).
+
+    .venv/bin/python benchmarks/world_model.py            # full
+    .venv/bin/python benchmarks/world_model.py --quick    # fewer repeats
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import torch  # noqa: E402
+
+from lerobot.configs.types import FeatureType, PolicyFeature  # noqa: E402
+
+from policies.deform_wm.configuration_deform_wm import DeformWMConfig  # noqa: E402
+from policies.deform_wm.modeling_deform_wm import DeformWMPolicy  # noqa: E402
+
+
+def matmul_gflops(dtype: torch.dtype, n: int = 2048, reps: int = 5) -> float:
+    a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
+    a @ b
+    t = time.perf_counter()
+    for _ in range(reps):
+        a @ b
+    return 2 * n**3 * reps / (time.perf_counter() - t) / 1e9
+
+
+def dynamics_flops(cfg: DeformWMConfig, frames: int) -> float:
+    """FLOPs of one dynamics forward over `frames` frames (SDPA computes the full L x L)."""
+    n_tok, d = frames * cfg.n_patches, cfg.width
+    per_token_layer = 4 * d * d + 2 * d * cfg.mlp_dim + 2 * n_tok * d  # qkv+proj, MLP, QK^T + AV
+    macs = n_tok * (cfg.depth * per_token_layer + 2 * d * cfg.latent_dim)
+    return 2.0 * macs
+
+
+def make_policy(**kw) -> DeformWMPolicy:
+    cfg = DeformWMConfig(device="cpu", input_features={"observation.images.top": PolicyFeature(FeatureType.VISUAL, (3, 224, 224))},
+                         output_features={"action": PolicyFeature(FeatureType.ACTION, (4,))}, **kw)
+    return DeformWMPolicy(cfg)
+
+
+def train_step_time(bf16: bool, reps: int) -> float:
+    policy = make_policy(train_bf16=bf16)
+    policy.train()
+    opt = torch.optim.AdamW(policy.get_optim_params(), lr=1e-4)
+    h = policy.config.n_history
+    batch = {"observation.images.top": torch.rand(8, h + 1, 3, 224, 224),
+             "observation.images.top_is_pad": torch.zeros(8, h + 1, dtype=torch.bool),
+             "action": torch.rand(8, h, 4) * 0.1, "action_is_pad": torch.zeros(8, h, dtype=torch.bool)}
+    times = []
+    for _ in range(reps + 1):
+        t = time.perf_counter()
+        loss, _ = policy.forward(batch)
+        loss.backward()
+        opt.step()
+        opt.zero_grad()
+        times.append(time.perf_counter() - t)
+    return min(times[1:])
+
+
+def plan_time(bf16: bool, micro: int, iterations: int, goals: int = 1) -> tuple[float, float]:
+    policy = make_policy(plan_bf16=bf16, plan_microbatch=micro, cem_iterations=iterations, horizon=3, seed=0)
+    cur, goal = torch.rand(goals, 3, 224, 224), torch.rand(goals, 3, 224, 224)
+    policy.plan(cur[:1], goal[:1])  # warm-up (one-time allocations)
+    best = float("inf")
+    for _ in range(REPEATS):  # min over repeats: the box is shared, contention only adds time
+        t = time.perf_counter()
+        policy.plan(cur, goal)
+        best = min(best, time.perf_counter() - t)
+    return best, iterations
+
+
+REPEATS = 1
+
+
+def main():
+    global REPEATS
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--threads", type=int, default=os.cpu_count())
+    ap.add_argument("--repeats", type=int, default=2, help="timed repeats per CEM variant (min is printed)")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    cfg = DeformWMConfig(device="cpu")
+    reps = 1 if args.quick else 3
+    REPEATS = 1 if args.quick else args.repeats
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; model: {cfg.n_history} x {cfg.n_patches} tokens, "
+          f"{cfg.depth} layers x {cfg.width}, {cfg.n_heads} heads, MLP {cfg.mlp_dim}")
+    f32, bf = matmul_gflops(torch.float32), matmul_gflops(torch.bfloat16)
+    print(f"matmul 2048^3: fp32 {f32:.0f} GFLOP/s, bf16 {bf:.0f} GFLOP/s; load average {os.getloadavg()[0]:.1f}", flush=True)
+
+    fwd = dynamics_flops(cfg, cfg.n_history)
+    step_flops = 3 * fwd * 8  # forward + backward ~ 3x forward, batch 8 (encoder is negligible)
+    for bf16 in (False, True):
+        t = train_step_time(bf16, reps)
+        print(f"train step, batch 8, {'bf16' if bf16 else 'fp32'}: {t:.2f} s  ({step_flops / t / 1e9:.0f} GFLOP/s)"
+              f"  -> 10 epochs x 25 steps (50 episodes x 4 frames): {250 * t / 60:.1f} min compute")
+
+    # A plan from one frame: rollout step k sees k+1 real frames (padding is skipped).
+    T, S, iters = 3, cfg.cem_samples, cfg.cem_iterations
+    plan_flops = S * iters * sum(dynamics_flops(cfg, min(k + 1, cfg.n_history)) for k in range(T))
+    print(f"CEM plan {S} x {iters}, T={T}: {plan_flops / 1e12:.2f} TFLOP")
+    for bf16 in (True, False):
+        for micro, label in ((64, "batched"), (1, "one sample at a time")):
+            slow = micro == 1 or not bf16
+            it = (1 if micro == 1 and not bf16 else 2 if args.quick else 4) if slow else iters
+            t, ran = plan_time(bf16, micro, it)
+            full = t * iters / ran
+            mark = "~" if ran != iters else " "
+            print(f"  {'bf16' if bf16 else 'fp32'} {label:22s}: {mark}{full:6.1f} s per plan "
+                  f"({plan_flops / full / 1e9:.0f} GFLOP/s){'' if ran == iters else f'  [timed {ran} iterations]'}",
+                  flush=True)
+    goals, it = 4, 2 if args.quick else 5
+    for micro in (16, 32, 64):
+        t, ran = plan_time(True, micro, it, goals=goals)
+        full = t * iters / ran
+        print(f"  bf16, {goals} goals in one call, micro-batch {micro:2d}: ~{full:6.1f} s ({full / goals:.1f} s per goal, "
+              f"{goals * plan_flops / full / 1e9:.0f} GFLOP/s)  [timed {ran} iterations]", flush=True)
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,1 @@
+"""LeRobot policies of deform-wm."""

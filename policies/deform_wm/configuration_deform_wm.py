@@ -1,0 +1,153 @@
+"""DeformWMConfig: every constant of the world-model policy (encoder, dynamics, loss, CEM).
+
+Registered as LeRobot policy type ``deform_wm``. The defaults are the paper's preset
+(depth 6, width 384, AdamW lr 1e-4, batch 8, 10 epochs, history 3, CEM 16 x 20); tests
+override them with tiny values. Choices the paper leaves open, fixed here:
+- 6 heads of 64 (SDPA's fast path prefers head dim 64) and MLP 4 x 384 = 1536;
+- the policy normalises actions itself (min-max to [-1, 1] from the dataset stats it
+  stores as buffers), so the processor pipeline uses IDENTITY everywhere and
+  ``select_action`` / ``plan`` return dataset units exactly once, with no unnormaliser.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from lerobot.configs import NormalizationMode, PreTrainedConfig
+from lerobot.optim import AdamWConfig
+
+ENCODERS = ("learned", "dinov2")
+CEM_COSTS = ("final", "sum")
+
+
+@PreTrainedConfig.register_subclass("deform_wm")
+@dataclass
+class DeformWMConfig(PreTrainedConfig):
+    # --- data keys and windows -------------------------------------------------------
+    image_key: str = "observation.images.top"
+    goal_key: str = "observation.images.goal"  # goal image at inference (select_action)
+    n_history: int = 3  # frames the dynamics sees; training windows t-H+1..t -> t+1
+
+    # Everything IDENTITY: pixels are scaled inside the encoders (ImageNet mean/std),
+    # actions are min-max normalised inside the policy (see module docstring).
+    normalization_mapping: dict[str, NormalizationMode] = field(
+        default_factory=lambda: {
+            "VISUAL": NormalizationMode.IDENTITY,
+            "STATE": NormalizationMode.IDENTITY,
+            "ACTION": NormalizationMode.IDENTITY,
+        }
+    )
+    # Fallback action range (dataset units: x, y, z in m, r in rad) used only when the
+    # policy is built without dataset stats; the grip contract of deform_dataset.
+    action_low: list[float] = field(default_factory=lambda: [-0.06, -0.06, 0.0, -math.pi / 2])
+    action_high: list[float] = field(default_factory=lambda: [0.06, 0.06, 0.12, math.pi / 2])
+
+    # --- observation encoder ---------------------------------------------------------
+    encoder: str = "learned"  # "learned" (patch linear + LayerNorm) | "dinov2" (frozen ViT-S/14)
+    encoder_input_size: int = 196  # px; 196 / 14 = 14 x 14 = 196 patches
+    patch_size: int = 14
+    latent_dim: int = 384  # patch latent width (DINOv2 ViT-S: 384, fixed)
+    encoder_weights: str | None = None  # dinov2: path to the official dinov2_vits14_pretrain.pth
+    encoder_random_init: bool = False  # dinov2 with random weights: tests only, never silent
+    feature_cache_size: int = 4096  # frozen-encoder features cached per distinct frame
+
+    # --- anti-collapse (learned encoder only): VICReg variance + covariance terms -------
+    vc_std_target: float = 1.0  # hinge: per-dimension std over the batch must reach this
+    vc_var_weight: float = 1.0
+    vc_cov_weight: float = 0.04
+
+    # --- dynamics (ViT predictor, frame-causal, no CLS / pooling) ----------------------
+    depth: int = 6
+    width: int = 384
+    n_heads: int = 6
+    mlp_dim: int = 1536
+    action_embed_hidden: int = 128
+    dropout: float = 0.0
+    train_bf16: bool = True  # bf16 autocast inside forward (AMX on CPU, ~2x); loss in fp32
+
+    # --- CEM planner -------------------------------------------------------------------
+    horizon: int = 3  # grips planned per call (T)
+    n_action_steps: int = 1  # grips select_action executes before replanning
+    cem_samples: int = 16
+    cem_iterations: int = 20
+    cem_elites: int = 4
+    cem_init_std: float = 1.0  # in normalised action space, where the dataset range is [-1, 1]
+    cem_min_std: float = 0.05
+    cem_momentum: float = 0.0  # fraction of the previous mean/std kept at each update
+    cem_cost: str = "final"  # "final": ||z_T - z_goal||^2, "sum": summed over the T steps
+    plan_bf16: bool = True  # bf16 autocast for planning, rollouts and the frozen encoder
+    plan_microbatch: int = 16  # rollouts per forward (goals x samples flattened); 16 measured best (benchmarks)
+    warm_start: bool = True
+    seed: int | None = None  # planner RNG seed; None: torch's global RNG
+
+    # --- training preset (lerobot-train reads these through get_optimizer_preset) --------
+    optimizer_lr: float = 1e-4
+    optimizer_weight_decay: float = 1e-2
+    optimizer_grad_clip_norm: float = 1.0
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.encoder not in ENCODERS:
+            raise ValueError(f"policy.encoder={self.encoder!r}: expected one of {ENCODERS}")
+        if self.cem_cost not in CEM_COSTS:
+            raise ValueError(f"policy.cem_cost={self.cem_cost!r}: expected one of {CEM_COSTS}")
+        if self.encoder_input_size % self.patch_size:
+            raise ValueError(
+                f"policy.encoder_input_size={self.encoder_input_size} is not a multiple of "
+                f"policy.patch_size={self.patch_size}"
+            )
+        if self.encoder == "dinov2" and (self.latent_dim != 384 or self.patch_size != 14):
+            raise ValueError(
+                f"policy.encoder=dinov2 is ViT-S/14: needs latent_dim=384 and patch_size=14, "
+                f"got {self.latent_dim} and {self.patch_size}"
+            )
+        if self.width % self.n_heads:
+            raise ValueError(f"policy.width={self.width} not divisible by policy.n_heads={self.n_heads}")
+        if not 1 <= self.cem_elites <= self.cem_samples:
+            raise ValueError(
+                f"policy.cem_elites={self.cem_elites}: expected 1..cem_samples={self.cem_samples}"
+            )
+        if self.n_history < 1 or self.horizon < 1:
+            raise ValueError(f"policy.n_history={self.n_history}, horizon={self.horizon}: expected >= 1")
+        if not 1 <= self.n_action_steps <= self.horizon:
+            raise ValueError(f"policy.n_action_steps={self.n_action_steps}: expected 1..horizon")
+        if len(self.action_low) != len(self.action_high):
+            raise ValueError("policy.action_low and policy.action_high differ in length")
+
+    @property
+    def n_patches(self) -> int:
+        return (self.encoder_input_size // self.patch_size) ** 2
+
+    # Frames t-H+1 .. t+1 (the +1 is the target) and actions t-H+1 .. t, in frames.
+    @property
+    def observation_delta_indices(self) -> list[int]:
+        return list(range(1 - self.n_history, 2))
+
+    @property
+    def action_delta_indices(self) -> list[int]:
+        return list(range(1 - self.n_history, 1))
+
+    @property
+    def reward_delta_indices(self) -> None:
+        return None
+
+    def get_optimizer_preset(self) -> AdamWConfig:
+        return AdamWConfig(
+            lr=self.optimizer_lr,
+            weight_decay=self.optimizer_weight_decay,
+            grad_clip_norm=self.optimizer_grad_clip_norm,
+        )
+
+    def get_scheduler_preset(self) -> None:
+        return None
+
+    def validate_features(self) -> None:
+        if self.image_key not in self.image_features:
+            raise ValueError(
+                f"policy.image_key={self.image_key!r} is not an image feature of the dataset; "
+                f"image features: {list(self.image_features)}"
+            )
+        if self.action_feature is None or self.action_feature.shape != (len(self.action_low),):
+            shape = None if self.action_feature is None else self.action_feature.shape
+            raise ValueError(f"dataset 'action' shape {shape}: expected ({len(self.action_low)},)")

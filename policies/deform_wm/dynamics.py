@@ -1,0 +1,79 @@
+"""ViT latent dynamics: patch latents of H frames + their actions -> next-frame patch latents.
+
+No CLS token, no pooling. Tokens = projected patch latents + learned spatial and temporal
+position embeddings + the action embedding of their frame (an MLP of the 4-d grip, added
+to every patch of that frame). Attention is frame-causal through PyTorch SDPA: a patch sees
+every patch of its own and earlier frames, and never a frame flagged as padding (its own
+frame stays visible so a padded row is never empty). Because padded frames are invisible,
+running on the valid frames alone (placed at the LAST temporal positions, as training pads
+at the front) gives the same outputs: the rollouts use this to skip padded tokens.
+Output at frame position i is the prediction of frame i+1 (teacher forcing in training).
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+class Block(nn.Module):
+    def __init__(self, width: int, heads: int, mlp_dim: int, dropout: float):
+        super().__init__()
+        self.heads, self.dropout = heads, dropout
+        self.norm1, self.norm2 = nn.LayerNorm(width), nn.LayerNorm(width)
+        self.qkv, self.proj = nn.Linear(width, 3 * width), nn.Linear(width, width)
+        self.mlp = nn.Sequential(nn.Linear(width, mlp_dim), nn.GELU(), nn.Linear(mlp_dim, width),
+                                 nn.Dropout(dropout))
+
+    def forward(self, x: torch.Tensor, attn_mask: torch.Tensor) -> torch.Tensor:
+        b, n, d = x.shape
+        q, k, v = self.qkv(self.norm1(x)).view(b, n, 3, self.heads, d // self.heads).permute(2, 0, 3, 1, 4)
+        a = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask,
+                                           dropout_p=self.dropout if self.training else 0.0)
+        x = x + self.proj(a.transpose(1, 2).reshape(b, n, d))
+        return x + self.mlp(self.norm2(x))
+
+
+class LatentDynamics(nn.Module):
+    def __init__(self, latent_dim: int, n_patches: int, n_history: int, action_dim: int, width: int,
+                 depth: int, heads: int, mlp_dim: int, action_hidden: int, dropout: float = 0.0):
+        super().__init__()
+        self.n_patches, self.n_history = n_patches, n_history
+        self.latent_in = nn.Linear(latent_dim, width)
+        self.spatial_pos = nn.Parameter(torch.randn(1, 1, n_patches, width) * 0.02)
+        self.temporal_pos = nn.Parameter(torch.randn(1, n_history, 1, width) * 0.02)
+        self.action_encoder = nn.Sequential(nn.Linear(action_dim, action_hidden), nn.GELU(),
+                                            nn.Linear(action_hidden, width))
+        self.blocks = nn.ModuleList(Block(width, heads, mlp_dim, dropout) for _ in range(depth))
+        self.norm = nn.LayerNorm(width)
+        self.head = nn.Linear(width, latent_dim)
+
+    def attention_mask(self, frame_valid: torch.Tensor) -> torch.Tensor:
+        """(B, F) bool -> (B, 1, F*N, F*N) bool: True where a query token may attend a key."""
+        f = frame_valid.shape[1]
+        frame = torch.arange(f, device=frame_valid.device)
+        causal = frame[:, None] >= frame[None, :]  # query frame >= key frame
+        allowed = causal[None] & (frame_valid[:, None, :] | torch.eye(f, dtype=torch.bool,
+                                                                       device=frame.device)[None])
+        n = self.n_patches
+        return allowed.repeat_interleave(n, 1).repeat_interleave(n, 2)[:, None]
+
+    def forward(self, z: torch.Tensor, actions: torch.Tensor, frame_valid: torch.Tensor | None = None
+                ) -> torch.Tensor:
+        """z (B, F, N, D), actions (B, F, A) normalised, frame_valid (B, F) -> (B, F, N, D).
+
+        F <= n_history; the F frames take the last F temporal positions (the newest frame is
+        always at position n_history - 1, exactly as in training windows).
+        """
+        b, f, n, _ = z.shape
+        if f > self.n_history or n != self.n_patches:
+            raise ValueError(f"dynamics got {f} frames x {n} patches; built for <= {self.n_history} x {self.n_patches}")
+        if frame_valid is None:  # all frames real: one mask shared by the whole batch
+            frame_valid = torch.ones(1, f, dtype=torch.bool, device=z.device)
+        x = self.latent_in(z) + self.spatial_pos + self.temporal_pos[:, self.n_history - f:]
+        x = (x + self.action_encoder(actions)[:, :, None]).reshape(b, f * n, -1)
+        mask = self.attention_mask(frame_valid)
+        for block in self.blocks:
+            x = block(x, mask)
+        return self.head(self.norm(x)).reshape(b, f, n, -1)

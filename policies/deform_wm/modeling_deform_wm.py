@@ -1,0 +1,322 @@
+"""DeformWMPolicy: a ViT latent world model of plasticine grips that plans with CEM.
+
+Training (``forward``, used by lerobot-train): frames t-H+1..t+1 and actions t-H+1..t are
+encoded to patch latents; the frame-causal dynamics predicts frame i+1 at every history
+position i (teacher forcing); the loss is the MSE to the encoded frames, masked where the
+input frame, its action or the target is padding (``*_is_pad``), plus, for the learned
+encoder, VICReg variance/covariance terms that make a constant embedding costly.
+
+Inference API (what eval/ calls; images are uint8 numpy (B, 224, 224, 3), uint8 torch
+(B, H, W, 3) / (B, 3, H, W), or float torch (B, 3, H, W) in [0, 1]; one image without the
+batch axis is accepted too):
+
+    policy = DeformWMPolicy.from_pretrained("OUT/checkpoints/last/pretrained_model")
+    actions, info = policy.plan(current_images, goal_images, horizon=None)
+        # actions: float32 numpy (B, T, 4) in dataset units (x, y, z in m, r in rad)
+        # info: "cem_costs" numpy (B, iterations) best-elite latent cost per CEM iteration,
+        #       "final_cost" numpy (B,) latent cost of the returned plan, "plan_time_s" float
+    z = policy.encode(images)                       # (B, N, D) patch latents, no grad
+    z_pred = policy.rollout(z_or_images, actions)   # (B, T, N, D); actions in dataset units
+    policy.select_action(batch) -> (B, 4)           # batch: "observation.images.top" and
+                                                    # "observation.images.goal", (B, 3, H, W)
+    policy.predict_action_chunk(batch) -> (B, T, 4) # all T planned grips, dataset units
+    policy.reset()                                  # clears history, action queue, warm start
+
+Dataset units are produced here, exactly once: the policy holds the dataset's action
+min/max as buffers and the processors are IDENTITY, so do NOT unnormalise again.
+select_action keeps its own history of observed frames and executed grips (n_history), so
+planning uses the same history the model was trained with; a fresh episode is padded the
+way LeRobot pads training windows (padded frames are invisible to the attention).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import time
+from collections import OrderedDict, deque
+from contextlib import nullcontext
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from lerobot.policies.pretrained import PreTrainedPolicy
+from lerobot.utils.constants import ACTION
+
+from .configuration_deform_wm import DeformWMConfig
+from .dynamics import LatentDynamics
+from .encoders import build_encoder, load_dinov2_weights
+from .planner import cem_plan
+
+
+def _autocast(device: torch.device, enabled: bool):
+    if not enabled or device.type not in ("cpu", "cuda"):
+        return nullcontext()
+    return torch.autocast(device.type, dtype=torch.bfloat16)
+
+
+def embedding_std(z: Tensor) -> Tensor:
+    """Collapse metric: per-dimension std over all tokens of a batch, (D,)."""
+    return z.reshape(-1, z.shape[-1]).float().std(dim=0)
+
+
+def vicreg_terms(z: Tensor, std_target: float) -> tuple[Tensor, Tensor]:
+    """Variance hinge and off-diagonal covariance of tokens (M, D) (Bardes et al., VICReg)."""
+    z = z.float() - z.float().mean(dim=0)
+    std = torch.sqrt(z.var(dim=0) + 1e-4)
+    var_loss = F.relu(std_target - std).mean()
+    cov = (z.T @ z) / max(z.shape[0] - 1, 1)
+    off_diag = cov - torch.diag(torch.diag(cov))
+    return var_loss, off_diag.pow(2).sum() / z.shape[1]
+
+
+class DeformWMPolicy(PreTrainedPolicy):
+    config_class = DeformWMConfig
+    name = "deform_wm"
+    _loading_checkpoint = False  # from_pretrained: the checkpoint carries the encoder weights
+
+    def __init__(self, config: DeformWMConfig, dataset_stats: dict | None = None, **kwargs):
+        super().__init__(config)
+        if config.input_features:
+            config.validate_features()
+        self.config = config
+        self.encoder = build_encoder(config)
+        if config.encoder == "dinov2" and not (config.encoder_random_init or type(self)._loading_checkpoint):
+            load_dinov2_weights(self.encoder, config.encoder_weights)
+        self.dynamics = LatentDynamics(
+            config.latent_dim, config.n_patches, config.n_history, len(config.action_low), config.width,
+            config.depth, config.n_heads, config.mlp_dim, config.action_embed_hidden, config.dropout)
+        low, high = torch.tensor(config.action_low), torch.tensor(config.action_high)
+        if dataset_stats is not None and ACTION in dataset_stats:
+            low = torch.as_tensor(np.asarray(dataset_stats[ACTION]["min"]), dtype=torch.float32).flatten()
+            high = torch.as_tensor(np.asarray(dataset_stats[ACTION]["max"]), dtype=torch.float32).flatten()
+        self.register_buffer("action_low", low.float())
+        self.register_buffer("action_high", high.float())
+        self._feature_cache: OrderedDict[bytes, Tensor] = OrderedDict()
+        self.reset()
+
+    @classmethod
+    def from_pretrained(cls, pretrained_name_or_path, *, strict: bool = True, **kwargs):
+        """LeRobot's loader, but strict (a missing tensor is an error, not a log line) and
+        without reading ``encoder_weights``: a checkpoint already holds the DINOv2 weights."""
+        cls._loading_checkpoint = True
+        try:
+            return super().from_pretrained(pretrained_name_or_path, strict=strict, **kwargs)
+        finally:
+            cls._loading_checkpoint = False
+
+    def get_optim_params(self):
+        return [p for p in self.parameters() if p.requires_grad]
+
+    def reset(self):
+        h = self.config.n_history
+        self._z_history: deque[Tensor] = deque(maxlen=h)
+        self._a_history: deque[Tensor] = deque(maxlen=max(h - 1, 1))
+        self._action_queue: deque[Tensor] = deque()
+        self._warm_mean: Tensor | None = None
+
+    # ---- units ---------------------------------------------------------------------
+    def normalize_actions(self, a: Tensor) -> Tensor:
+        span = (self.action_high - self.action_low).clamp_min(1e-8)
+        return 2 * (a - self.action_low) / span - 1
+
+    def unnormalize_actions(self, a: Tensor) -> Tensor:
+        a = (a.clamp(-1, 1) + 1) / 2 * (self.action_high - self.action_low) + self.action_low
+        return torch.minimum(torch.maximum(a, self.action_low), self.action_high)  # no float overshoot
+
+    @property
+    def device(self) -> torch.device:
+        return self.action_low.device
+
+    def to_image_tensor(self, images) -> Tensor:
+        """Any supported image batch -> float (B, 3, H, W) in [0, 1] on the policy's device."""
+        x = torch.from_numpy(np.ascontiguousarray(images)) if isinstance(images, np.ndarray) else images
+        if not isinstance(x, Tensor):
+            raise TypeError(f"images: expected numpy array or torch tensor, got {type(images).__name__}")
+        if x.ndim == 3:
+            x = x[None]
+        if x.ndim != 4:
+            raise ValueError(f"images: expected (B, H, W, 3) or (B, 3, H, W), got shape {tuple(x.shape)}")
+        if x.shape[1] != 3 and x.shape[-1] == 3:
+            x = x.permute(0, 3, 1, 2)
+        x = x.to(self.device)
+        return x.float() / 255.0 if x.dtype == torch.uint8 else x.float()
+
+    # ---- encoding --------------------------------------------------------------------
+    def encode_frames(self, images: Tensor) -> Tensor:
+        """(M, 3, H, W) in [0, 1] -> (M, N, D). Frozen encoders go through a per-frame cache."""
+        if self.config.encoder == "learned":
+            return self.encoder(images)
+        keys = [hashlib.blake2b(f.mul(255).round().to(torch.uint8).cpu().numpy().tobytes(),
+                                digest_size=16).digest() + bytes(str(tuple(f.shape)), "ascii")
+                for f in images]
+        todo = [i for i, k in enumerate(keys) if k not in self._feature_cache]
+        if todo:
+            with torch.no_grad(), _autocast(images.device, self.config.plan_bf16):
+                fresh = self.encoder(images[todo]).float()
+            for i, z in zip(todo, fresh, strict=True):
+                self._feature_cache[keys[i]] = z
+            while len(self._feature_cache) > self.config.feature_cache_size:
+                self._feature_cache.popitem(last=False)
+        return torch.stack([self._feature_cache[k] for k in keys])
+
+    @torch.no_grad()
+    def encode(self, images) -> Tensor:
+        return self.encode_frames(self.to_image_tensor(images)).float()
+
+    # ---- training --------------------------------------------------------------------
+    def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
+        cfg = self.config
+        frames = batch[cfg.image_key]  # (B, H+1, 3, h, w)
+        b, f1 = frames.shape[:2]
+        h = f1 - 1
+        frame_pad = batch.get(f"{cfg.image_key}_is_pad", torch.zeros(b, f1, dtype=torch.bool, device=frames.device))
+        action_pad = batch.get(f"{ACTION}_is_pad", torch.zeros(b, h, dtype=torch.bool, device=frames.device))
+        actions = self.normalize_actions(batch[ACTION].float())
+        with _autocast(frames.device, cfg.train_bf16):
+            z = self.encode_frames(frames.flatten(0, 1)).reshape(b, f1, cfg.n_patches, -1)
+            valid_in = ~frame_pad[:, :h] & ~action_pad
+            pred = self.dynamics(z[:, :h], actions, valid_in)
+        valid = (valid_in & ~frame_pad[:, 1:]).float()  # (B, H): input, action and target real
+        err = (pred.float() - z[:, 1:].float()).pow(2).mean(dim=(2, 3))
+        per_sample = (err * valid).sum(1) / valid.sum(1).clamp_min(1)
+        mse = (err * valid).sum() / valid.sum().clamp_min(1)
+        real_tokens = z[~frame_pad].float()  # (M, N, D) unpadded frames
+        std = embedding_std(real_tokens.detach())
+        info = {"mse": mse.item(), "embed_std": std.mean().item(), "embed_std_min": std.min().item()}
+        loss, extra = mse, 0.0
+        if cfg.encoder == "learned":
+            var_loss, cov_loss = vicreg_terms(real_tokens.reshape(-1, real_tokens.shape[-1]), cfg.vc_std_target)
+            extra = cfg.vc_var_weight * var_loss + cfg.vc_cov_weight * cov_loss
+            loss = mse + extra
+            info |= {"vc_var": var_loss.item(), "vc_cov": cov_loss.item()}
+        if reduction == "none":
+            return per_sample + extra, info
+        return loss, info
+
+    # ---- rollouts --------------------------------------------------------------------
+    def _rollout_normalized(self, z_hist: Tensor, a_hist: Tensor, actions: Tensor) -> Tensor:
+        """z_hist (B, h, N, D) real frames, a_hist (B, h-1, A) grips applied from the first
+        h-1 of them, actions (B, T, A) normalised grips from the last frame on -> (B, T, N, D).
+        Only real frames enter the transformer (padding would be invisible anyway)."""
+        n_hist = self.config.n_history
+        zs, acts, preds = z_hist, a_hist, []
+        for k in range(actions.shape[1]):
+            acts = torch.cat([acts, actions[:, k : k + 1]], dim=1)
+            nxt = self.dynamics(zs[:, -n_hist:], acts[:, -n_hist:])[:, -1]
+            preds.append(nxt)
+            zs = torch.cat([zs, nxt[:, None]], dim=1)
+        return torch.stack(preds, dim=1)
+
+    @torch.no_grad()
+    def rollout(self, z_history_or_images, actions, history_actions=None) -> Tensor:
+        """Predict latents after each grip. ``z_history_or_images``: images (see module doc),
+        latents (B, N, D) or a latent history (B, h, N, D); ``actions`` (B, T, 4) and
+        ``history_actions`` (B, h-1, 4) in dataset units. Returns (B, T, N, D) float32."""
+        x = z_history_or_images
+        is_latent = (isinstance(x, Tensor) and x.is_floating_point()
+                     and tuple(x.shape[-2:]) == (self.config.n_patches, self.config.latent_dim))
+        if not is_latent:
+            z = self.encode(x)[:, None]
+        else:
+            z = x.to(self.device).float()
+            z = z[:, None] if z.ndim == 3 else z
+        actions = self.normalize_actions(torch.as_tensor(actions, dtype=torch.float32, device=self.device))
+        if history_actions is None:
+            if z.shape[1] > 1:
+                raise ValueError(f"a latent history of {z.shape[1]} frames needs history_actions (B, {z.shape[1] - 1}, 4)")
+            a_hist = actions[:, :0]
+        else:
+            a_hist = self.normalize_actions(torch.as_tensor(history_actions, dtype=torch.float32, device=self.device))
+        with _autocast(self.device, self.config.plan_bf16):
+            return self._rollout_normalized(z, a_hist, actions).float()
+
+    # ---- planning --------------------------------------------------------------------
+    @torch.no_grad()
+    def _plan_latent(self, z_hist: Tensor, a_hist: Tensor, z_goal: Tensor, horizon: int,
+                     init_mean: Tensor | None) -> tuple[Tensor, dict]:
+        """CEM for B problems at once; returns normalised plans (B, T, A) and info."""
+        cfg = self.config
+        b = z_hist.shape[0]
+        micro = max(1, cfg.plan_microbatch)
+
+        def cost_fn(candidates: Tensor) -> Tensor:  # (B, S, T, A) -> (B, S)
+            s = candidates.shape[1]
+            flat = candidates.reshape(b * s, horizon, -1)
+            costs = []
+            for lo in range(0, b * s, micro):  # goals x samples flattened into micro-batches
+                idx = torch.arange(lo, min(lo + micro, b * s), device=flat.device) // s
+                with _autocast(self.device, cfg.plan_bf16):
+                    pred = self._rollout_normalized(z_hist[idx], a_hist[idx], flat[lo : lo + micro]).float()
+                sq = (pred - z_goal[idx, None]).pow(2).mean(dim=(2, 3))  # (m, T)
+                costs.append(sq[:, -1] if cfg.cem_cost == "final" else sq.sum(1))
+            return torch.cat(costs).reshape(b, s)
+
+        gen = None
+        if cfg.seed is not None:
+            gen = torch.Generator(device=self.device).manual_seed(cfg.seed)
+        res = cem_plan(cost_fn, b, horizon, len(cfg.action_low), samples=cfg.cem_samples,
+                       iterations=cfg.cem_iterations, elites=cfg.cem_elites, init_mean=init_mean,
+                       init_std=cfg.cem_init_std, min_std=cfg.cem_min_std, momentum=cfg.cem_momentum,
+                       device=self.device, generator=gen)
+        return res.best_actions, {"cem_costs": res.iteration_costs, "final_cost": res.best_cost, "mean": res.mean}
+
+    @torch.no_grad()
+    def plan(self, current_images, goal_images, horizon: int | None = None) -> tuple[np.ndarray, dict]:
+        """Plan T grips from each current image toward its goal image (all B at once)."""
+        t0 = time.perf_counter()
+        horizon = horizon or self.config.horizon
+        z0, zg = self.encode(current_images), self.encode(goal_images)
+        if z0.shape[0] != zg.shape[0]:
+            raise ValueError(f"plan: {z0.shape[0]} current images but {zg.shape[0]} goal images")
+        plan, info = self._plan_latent(z0[:, None], z0.new_zeros(z0.shape[0], 0, len(self.config.action_low)),
+                                       zg, horizon, None)
+        actions = self.unnormalize_actions(plan).cpu().numpy().astype(np.float32)
+        return actions, {"cem_costs": info["cem_costs"].cpu().numpy(), "final_cost": info["final_cost"].cpu().numpy(),
+                         "plan_time_s": time.perf_counter() - t0}
+
+    def _plan_from_batch(self, batch: dict[str, Tensor], remember: bool) -> Tensor:
+        cfg = self.config
+        if cfg.goal_key not in batch:
+            raise KeyError(f"select_action/predict_action_chunk need the goal image under {cfg.goal_key!r} "
+                           f"(policy.goal_key); batch keys: {sorted(batch)}")
+        current = batch[cfg.image_key]
+        current = current[:, -1] if current.ndim == 5 else current  # (B, T, 3, H, W) -> newest frame
+        goal = batch[cfg.goal_key]
+        goal = goal[:, -1] if goal.ndim == 5 else goal
+        z_now, z_goal = self.encode(current), self.encode(goal)
+        b = z_now.shape[0]
+        zs = list(self._z_history) if self._z_history and self._z_history[-1].shape[0] == b else []
+        acts = list(self._a_history)[-(len(zs)):] if zs and self.config.n_history > 1 else []
+        zs = (zs + [z_now])[-cfg.n_history:]
+        acts = acts[-(len(zs) - 1):] if len(zs) > 1 else []
+        z_hist = torch.stack(zs, dim=1)
+        a_hist = torch.stack(acts, dim=1) if acts else z_now.new_zeros(b, 0, len(cfg.action_low))
+        warm = self._warm_mean if (cfg.warm_start and self._warm_mean is not None
+                                   and self._warm_mean.shape[0] == b) else None
+        plan, info = self._plan_latent(z_hist, a_hist, z_goal, cfg.horizon, warm)
+        if remember:
+            self._z_history.clear()
+            self._z_history.extend(zs)
+            self._last_info = info
+            shift = cfg.n_action_steps  # warm start: drop the grips about to run, pad with the centre
+            self._warm_mean = torch.cat([info["mean"][:, shift:], info["mean"].new_zeros(b, shift, plan.shape[-1])], 1)
+        return plan
+
+    @torch.no_grad()
+    def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
+        return self.unnormalize_actions(self._plan_from_batch(batch, remember=False))
+
+    @torch.no_grad()
+    def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
+        """Next grip (B, 4) in dataset units; replans every ``n_action_steps`` grips."""
+        if not self._action_queue:
+            plan = self._plan_from_batch(batch, remember=True)
+            self._action_queue.extend(plan[:, : self.config.n_action_steps].unbind(1))
+        else:  # still record the newly observed frame in the history
+            current = batch[self.config.image_key]
+            self._z_history.append(self.encode(current[:, -1] if current.ndim == 5 else current))
+        action = self._action_queue.popleft()
+        self._a_history.append(action)
+        return self.unnormalize_actions(action)

@@ -1,0 +1,54 @@
+"""Cross-Entropy Method over action sequences, batched over problems (goals) and samples.
+
+Works in normalised action space where the dataset's action range is the box [-1, 1]^A:
+samples are Gaussian around a per-problem mean and clipped to the box, so every evaluated
+plan is a legal grip sequence. Each iteration evaluates all B x S sequences with ONE call of
+``cost_fn`` (the caller batches the rollouts), keeps the top-k elites, and refits mean/std.
+Sample 0 of every iteration is the current mean itself, so the mean is always scored.
+Returns the best sequence seen over all iterations (its cost is known exactly) and the final
+mean (for warm-starting the next call).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+
+@dataclass
+class CEMResult:
+    best_actions: torch.Tensor  # (B, T, A) normalised, lowest cost seen
+    best_cost: torch.Tensor  # (B,)
+    iteration_costs: torch.Tensor  # (B, iterations): best elite cost of each iteration
+    mean: torch.Tensor  # (B, T, A) final mean, for a warm start
+    std: torch.Tensor  # (B, T, A)
+
+
+@torch.no_grad()
+def cem_plan(cost_fn, n_problems: int, horizon: int, action_dim: int, *, samples: int = 16,
+             iterations: int = 20, elites: int = 4, init_mean: torch.Tensor | None = None,
+             init_std: float = 1.0, min_std: float = 0.05, momentum: float = 0.0,
+             device: torch.device | str = "cpu", generator: torch.Generator | None = None) -> CEMResult:
+    """cost_fn: (B, S, T, A) normalised actions in [-1, 1] -> (B, S) costs (lower is better)."""
+    shape = (n_problems, horizon, action_dim)
+    mean = torch.zeros(shape, device=device) if init_mean is None else init_mean.to(device).clone()
+    std = torch.full(shape, float(init_std), device=device)
+    best_actions, best_cost = mean.clamp(-1, 1).clone(), torch.full((n_problems,), float("inf"), device=device)
+    history = []
+    rows = torch.arange(n_problems, device=device)
+    for _ in range(iterations):
+        noise = torch.randn((n_problems, samples, *shape[1:]), device=device, generator=generator)
+        noise[:, 0] = 0.0  # sample 0 = the mean
+        candidates = (mean[:, None] + std[:, None] * noise).clamp(-1.0, 1.0)
+        costs = cost_fn(candidates).float()  # (B, S)
+        elite_cost, elite_idx = costs.topk(elites, dim=1, largest=False)  # sorted ascending
+        elite = candidates[rows[:, None], elite_idx]  # (B, K, T, A)
+        improved = elite_cost[:, 0] < best_cost
+        best_cost = torch.where(improved, elite_cost[:, 0], best_cost)
+        best_actions[improved] = elite[improved, 0]
+        history.append(elite_cost[:, 0])
+        new_std = elite.std(dim=1, unbiased=False) if elites > 1 else torch.zeros_like(std)
+        mean = momentum * mean + (1 - momentum) * elite.mean(dim=1)
+        std = (momentum * std + (1 - momentum) * new_std).clamp_min(min_std)
+    return CEMResult(best_actions, best_cost, torch.stack(history, dim=1), mean, std)

@@ -1,0 +1,109 @@
+"""CEM planner: finds known optima, respects bounds, batches goals; the policy's plan API."""
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from wm_fixtures import tiny_config  # noqa: E402
+
+from policies.deform_wm.modeling_deform_wm import DeformWMPolicy  # noqa: E402
+from policies.deform_wm.planner import cem_plan  # noqa: E402
+
+torch.set_num_threads(2)
+
+
+def test_cem_finds_known_optimum_for_several_problems_at_once():
+    g = torch.Generator().manual_seed(0)
+    target = torch.rand(3, 4, 2, generator=g) * 1.6 - 0.8  # (B=3 problems, T=4, A=2), inside the box
+    calls = []
+
+    def cost(actions):  # (B, S, T, A) -> (B, S)
+        calls.append(actions.shape)
+        return (actions - target[:, None]).pow(2).sum(dim=(2, 3))
+
+    res = cem_plan(cost, 3, 4, 2, samples=64, iterations=30, elites=8, generator=g)
+    assert len(calls) == 30 and all(c == (3, 64, 4, 2) for c in calls)  # one batched call per iteration
+    torch.testing.assert_close(res.best_actions, target, atol=0.05, rtol=0)
+    assert res.iteration_costs.shape == (3, 30)
+    assert (res.iteration_costs[:, -1] < res.iteration_costs[:, 0]).all()
+    torch.testing.assert_close(res.best_cost, cost(res.best_actions[:, None])[:, 0])
+
+
+def test_cem_respects_bounds_when_the_optimum_is_outside():
+    target = torch.tensor([3.0, -2.0, 0.5])  # the box optimum is (1, -1, 0.5)
+    seen = []
+
+    def cost(actions):
+        seen.append(actions)
+        return (actions - target).pow(2).sum(dim=(2, 3))
+
+    res = cem_plan(cost, 1, 2, 3, samples=32, iterations=30, elites=4, init_std=2.0,
+                   generator=torch.Generator().manual_seed(1))
+    every = torch.cat([s.reshape(-1, 3) for s in seen])
+    assert every.min() >= -1.0 and every.max() <= 1.0
+    torch.testing.assert_close(res.best_actions[0], torch.tensor([[1.0, -1.0, 0.5]] * 2), atol=0.05, rtol=0)
+
+
+def test_warm_start_uses_the_given_mean():
+    target = torch.full((1, 2, 4), 0.7)
+
+    def cost(actions):
+        return (actions - target[:, None]).pow(2).sum(dim=(2, 3))
+
+    res = cem_plan(cost, 1, 2, 4, samples=4, iterations=1, elites=1, init_mean=target.clone(), init_std=0.5)
+    assert res.best_cost.item() == pytest.approx(0.0, abs=1e-9)  # sample 0 is the (warm) mean
+
+
+@pytest.fixture(scope="module")
+def policy():
+    torch.manual_seed(0)
+    return DeformWMPolicy(tiny_config(seed=0)).eval()
+
+
+def test_plan_api_units_bounds_and_batching(policy):
+    cur = np.random.default_rng(0).integers(0, 255, size=(3, 224, 224, 3), dtype=np.uint8)
+    goal = np.random.default_rng(1).integers(0, 255, size=(3, 224, 224, 3), dtype=np.uint8)
+    actions, info = policy.plan(cur, goal, horizon=3)
+    assert actions.shape == (3, 3, 4) and actions.dtype == np.float32
+    low, high = policy.action_low.numpy(), policy.action_high.numpy()
+    assert (actions >= low - 1e-6).all() and (actions <= high + 1e-6).all()
+    assert info["cem_costs"].shape == (3, policy.config.cem_iterations) and info["final_cost"].shape == (3,)
+    assert info["plan_time_s"] > 0
+    # final_cost is the latent cost of the returned plan
+    z_goal = policy.encode(goal)
+    pred = policy.rollout(cur, actions)
+    cost = ((pred[:, -1] - z_goal) ** 2).mean(dim=(1, 2)).numpy()
+    np.testing.assert_allclose(info["final_cost"], cost, rtol=0.05, atol=1e-3)  # bf16 planning vs fp32 check
+
+
+def test_microbatching_does_not_change_costs():
+    torch.manual_seed(0)
+    a = DeformWMPolicy(tiny_config(seed=3, plan_bf16=False, plan_microbatch=1)).eval()
+    b = DeformWMPolicy(tiny_config(seed=3, plan_bf16=False, plan_microbatch=64)).eval()
+    b.load_state_dict(a.state_dict())
+    cur, goal = torch.rand(2, 3, 224, 224), torch.rand(2, 3, 224, 224)
+    pa, ia = a.plan(cur, goal)
+    pb, ib = b.plan(cur, goal)
+    np.testing.assert_allclose(ia["cem_costs"], ib["cem_costs"], rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(pa, pb, atol=1e-5)
+
+
+def test_select_action_history_warm_start_and_reset(policy):
+    policy.reset()
+    batch = {"observation.images.top": torch.rand(2, 3, 224, 224), "observation.images.goal": torch.rand(2, 3, 224, 224)}
+    with pytest.raises(KeyError, match="observation.images.goal"):
+        policy.select_action({"observation.images.top": batch["observation.images.top"]})
+    for step in range(4):
+        action = policy.select_action(batch)
+        assert action.shape == (2, 4)
+        assert (action >= policy.action_low).all() and (action <= policy.action_high).all()
+        assert len(policy._z_history) == min(step + 1, policy.config.n_history)
+    assert policy._warm_mean is not None
+    chunk = policy.predict_action_chunk(batch)
+    assert chunk.shape == (2, policy.config.horizon, 4)
+    policy.reset()
+    assert policy._warm_mean is None and len(policy._z_history) == 0

@@ -1,0 +1,198 @@
+"""deform_wm policy: registration, save/load, shapes, the frame-causal mask, DINOv2 loading."""
+
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from wm_fixtures import tiny_config  # noqa: E402
+
+from lerobot.configs.policies import PreTrainedConfig  # noqa: E402
+from lerobot.policies.factory import get_policy_class, make_pre_post_processors  # noqa: E402
+
+from policies.deform_wm.configuration_deform_wm import DeformWMConfig  # noqa: E402
+from policies.deform_wm.encoders import DinoV2Encoder  # noqa: E402
+from policies.deform_wm.modeling_deform_wm import DeformWMPolicy, embedding_std, vicreg_terms  # noqa: E402
+
+torch.set_num_threads(2)
+
+
+def make_batch(b=2, h=3, size=224, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return {"observation.images.top": torch.rand(b, h + 1, 3, size, size, generator=g),
+            "observation.images.top_is_pad": torch.zeros(b, h + 1, dtype=torch.bool),
+            "action": torch.rand(b, h, 4, generator=g) * 0.1,
+            "action_is_pad": torch.zeros(b, h, dtype=torch.bool)}
+
+
+def test_registered_and_resolved_by_lerobot():
+    assert PreTrainedConfig.get_choice_class("deform_wm") is DeformWMConfig
+    assert get_policy_class("deform_wm") is DeformWMPolicy
+    cfg = tiny_config()
+    pre, post = make_pre_post_processors(cfg)  # resolved through processor_deform_wm by name
+    assert pre is not None and post is not None
+    assert cfg.observation_delta_indices == [-2, -1, 0, 1] and cfg.action_delta_indices == [-2, -1, 0]
+
+
+def test_config_errors_name_the_field():
+    with pytest.raises(ValueError, match="policy.encoder"):
+        tiny_config(encoder="resnet")
+    with pytest.raises(ValueError, match="encoder_input_size"):
+        tiny_config(encoder_input_size=50)
+    with pytest.raises(ValueError, match="cem_elites"):
+        tiny_config(cem_elites=99)
+
+
+def test_save_load_round_trip(tmp_path):
+    stats = {"action": {"min": torch.tensor([-0.05, -0.04, 0.01, -1.0]), "max": torch.tensor([0.05, 0.04, 0.11, 1.0])}}
+    policy = DeformWMPolicy(tiny_config(depth=1, horizon=3), dataset_stats=stats)
+    policy.save_pretrained(tmp_path)
+    loaded = DeformWMPolicy.from_pretrained(tmp_path)
+    assert loaded.config.horizon == 3 and loaded.config.depth == 1 and loaded.config.type == "deform_wm"
+    sd, sd2 = policy.state_dict(), loaded.state_dict()
+    assert sd.keys() == sd2.keys()
+    for k in sd:
+        torch.testing.assert_close(sd[k], sd2[k], msg=k)
+    torch.testing.assert_close(loaded.action_low, stats["action"]["min"])
+
+
+def test_forward_backward_shapes():
+    policy = DeformWMPolicy(tiny_config())
+    batch = make_batch()
+    loss, info = policy.forward(batch)
+    assert loss.ndim == 0 and torch.isfinite(loss)
+    assert {"mse", "embed_std", "embed_std_min", "vc_var", "vc_cov"} <= info.keys()
+    loss.backward()
+    assert policy.encoder.proj.weight.grad is not None and policy.encoder.proj.weight.grad.abs().sum() > 0
+    assert all(p.grad is not None for p in policy.dynamics.parameters())
+    per_sample, _ = policy.forward(batch, reduction="none")
+    assert per_sample.shape == (2,)
+    z = policy.encode(batch["observation.images.top"][:, 0])
+    assert z.shape == (2, 16, 32)  # 56 px / 14 = 4 x 4 patches, latent 32
+    pred = policy.rollout(z, torch.zeros(2, 5, 4))
+    assert pred.shape == (2, 5, 16, 32)
+
+
+def test_frame_causal_mask_and_padding():
+    torch.manual_seed(0)
+    dyn = DeformWMPolicy(tiny_config()).dynamics.eval()
+    z, a = torch.randn(2, 3, 16, 32), torch.randn(2, 3, 4)
+    out = dyn(z, a)
+    z2, a2 = z.clone(), a.clone()
+    z2[:, 2] += 5.0
+    a2[:, 2] += 1.0
+    out2 = dyn(z2, a2)
+    torch.testing.assert_close(out[:, :2], out2[:, :2])  # earlier frames never see a later one
+    assert (out[:, 2] - out2[:, 2]).abs().max() > 1e-3  # ... but the later frame does change
+    valid = torch.tensor([[False, True, True], [False, False, True]])
+    z3 = z.clone()
+    z3[:, 0] = torch.randn(2, 16, 32)  # padded content is invisible to the valid frames
+    torch.testing.assert_close(dyn(z, a, valid)[0, 1:], dyn(z3, a, valid)[0, 1:])
+    # running only the valid frames at the last positions == the padded window
+    torch.testing.assert_close(dyn(z, a, valid)[1, 2:], dyn(z[1:, 2:], a[1:, 2:])[0], atol=1e-5, rtol=1e-5)
+
+
+def test_loss_is_masked_where_target_or_input_is_padding():
+    policy = DeformWMPolicy(tiny_config()).eval()
+    batch = make_batch(b=1)
+    batch["observation.images.top_is_pad"][:, 3] = True  # last frame of the episode: no target
+    base, _ = policy.forward(batch)
+    batch2 = {k: v.clone() for k, v in batch.items()}
+    batch2["observation.images.top"][:, 3] = torch.rand(1, 3, 224, 224)
+    batch2["action"][:, 2] = 0.5
+    changed, _ = policy.forward(batch2)
+    torch.testing.assert_close(base, changed)
+
+
+def test_collapse_metric_and_regulariser_see_a_constant_embedding():
+    z_const = torch.ones(500, 32) * 0.3
+    assert embedding_std(z_const).max() < 1e-6
+    var_loss, _ = vicreg_terms(z_const, std_target=1.0)
+    assert var_loss > 0.95  # a constant embedding pays the full variance hinge
+    var_spread, _ = vicreg_terms(torch.randn(500, 32) * 2, std_target=1.0)
+    assert var_spread < 0.05
+
+
+# ---- DINOv2 ------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def dinov2_file(tmp_path_factory):
+    torch.manual_seed(0)
+    enc = DinoV2Encoder(56)
+    for p in enc.parameters():
+        p.data.normal_(0, 0.02)
+    path = tmp_path_factory.mktemp("dino") / "dinov2_vits14_pretrain.pth"
+    torch.save(enc.state_dict(), path)
+    return path, enc.state_dict()
+
+
+def test_dinov2_official_key_layout(dinov2_file):
+    _, sd = dinov2_file
+    assert len(sd) == 175 and sum(v.numel() for v in sd.values()) == 22_056_576
+    assert sd["pos_embed"].shape == (1, 1370, 384) and sd["mask_token"].shape == (1, 384)
+    assert sd["patch_embed.proj.weight"].shape == (384, 3, 14, 14)
+    assert sd["blocks.11.attn.qkv.weight"].shape == (1152, 384) and sd["blocks.0.mlp.fc1.weight"].shape == (1536, 384)
+    assert "blocks.5.ls1.gamma" in sd and "norm.weight" in sd
+
+
+def test_dinov2_strict_load_cache_and_checkpoint(dinov2_file, tmp_path):
+    src, sd = dinov2_file
+    path = tmp_path / "weights.pth"
+    path.write_bytes(src.read_bytes())
+    policy = DeformWMPolicy(tiny_config(encoder="dinov2", latent_dim=384, encoder_weights=str(path)))
+    for k, v in policy.encoder.state_dict().items():
+        torch.testing.assert_close(v, sd[k], msg=k)
+    assert not any(p.requires_grad for p in policy.encoder.parameters())
+    imgs = torch.rand(2, 3, 224, 224)
+    z = policy.encode(imgs)
+    assert z.shape == (2, 16, 384) and len(policy._feature_cache) == 2
+    torch.testing.assert_close(policy.encode(imgs), z)  # cache hit, same features
+    assert len(policy._feature_cache) == 2
+    loss, _ = policy.forward(make_batch(b=1))
+    loss.backward()  # only the dynamics learns
+    assert policy.encoder.blocks[0].attn.qkv.weight.grad is None
+    assert policy.dynamics.head.weight.grad is not None
+    # the checkpoint carries the encoder: loading it needs no weights file
+    policy.save_pretrained(tmp_path / "ckpt")
+    path.unlink()
+    loaded = DeformWMPolicy.from_pretrained(tmp_path / "ckpt")
+    torch.testing.assert_close(loaded.encode(imgs), z)
+
+
+def test_dinov2_errors(dinov2_file, tmp_path):
+    with pytest.raises(ValueError, match="encoder_weights"):
+        DeformWMPolicy(tiny_config(encoder="dinov2", latent_dim=384))
+    with pytest.raises(FileNotFoundError, match="missing.pth"):
+        DeformWMPolicy(tiny_config(encoder="dinov2", latent_dim=384, encoder_weights=str(tmp_path / "missing.pth")))
+    path, sd = dinov2_file
+    bad = dict(sd)
+    bad["blocks.3.mlp.fc1.weight"] = torch.zeros(10, 384)
+    del bad["norm.bias"]
+    bad_path = tmp_path / "bad.pth"
+    torch.save(bad, bad_path)
+    with pytest.raises(ValueError, match=r"blocks\.3\.mlp\.fc1\.weight.*|norm\.bias"):
+        DeformWMPolicy(tiny_config(encoder="dinov2", latent_dim=384, encoder_weights=str(bad_path)))
+    random_policy = DeformWMPolicy(tiny_config(encoder="dinov2", latent_dim=384, encoder_random_init=True))
+    assert random_policy.encode(torch.rand(1, 3, 224, 224)).shape == (1, 16, 384)
+
+
+def test_dinov2_matches_timm_reference_implementation():
+    """Same weights, same 37x37 grid (518 px, no interpolation): identical patch features."""
+    timm = pytest.importorskip("timm")
+    from timm.models.vision_transformer import checkpoint_filter_fn
+
+    torch.manual_seed(0)
+    enc = DinoV2Encoder(518)
+    for name, p in enc.named_parameters():
+        if "gamma" in name:
+            p.data.fill_(0.5)  # layer scale on: the blocks matter
+        elif p.ndim >= 2:
+            p.data.normal_(0, 0.05)
+    ref = timm.create_model("vit_small_patch14_dinov2", pretrained=False, img_size=518, init_values=1e-5).eval()
+    ref.load_state_dict(checkpoint_filter_fn(dict(enc.state_dict()), ref), strict=True)
+    x = torch.rand(1, 3, 518, 518)
+    with torch.no_grad():
+        ours, theirs = enc(x), ref.forward_features(enc.prep(x))[:, 1:]
+    torch.testing.assert_close(ours, theirs, atol=1e-4, rtol=1e-4)
+    assert theirs.std() > 0.1

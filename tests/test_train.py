@@ -1,0 +1,111 @@
+"""Training: no collapse in a tiny run; the real lerobot-train and deform-train end to end."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from wm_fixtures import IMAGE_KEY, TINY_FLAGS, tiny_config, tiny_grip_dataset, tiny_real_export  # noqa: E402,F401
+
+from policies.deform_wm.modeling_deform_wm import DeformWMPolicy  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+BIN = Path(sys.executable).parent
+ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "2"}
+COLLAPSE_THRESHOLD = 0.2  # per-dimension std of the embeddings, averaged over dimensions
+
+
+def load_samples(root, repo_id, cfg):
+    from lerobot.datasets import LeRobotDataset
+
+    deltas = {IMAGE_KEY: list(map(float, cfg.observation_delta_indices)),
+              "action": list(map(float, cfg.action_delta_indices))}
+    ds = LeRobotDataset(repo_id, root=root, delta_timestamps=deltas, video_backend="pyav")
+    keys = (IMAGE_KEY, f"{IMAGE_KEY}_is_pad", "action", "action_is_pad")
+    return [{k: ds[i][k] for k in keys} for i in range(len(ds))]
+
+
+def tiny_run(samples, steps=70, **overrides):
+    torch.manual_seed(0)
+    cfg = tiny_config(**overrides)
+    policy = DeformWMPolicy(cfg).train()
+    opt = torch.optim.AdamW(policy.get_optim_params(), lr=1e-3)
+    rng = np.random.default_rng(0)
+    stds, mses = [], []
+    for _ in range(steps):
+        idx = rng.choice(len(samples), size=4, replace=False)
+        batch = {k: torch.stack([samples[i][k] for i in idx]) for k in samples[0]}
+        loss, info = policy.forward(batch)
+        loss.backward()
+        opt.step()
+        opt.zero_grad()
+        stds.append(info["embed_std"])
+        mses.append(info["mse"])
+    return np.array(stds), np.array(mses)
+
+
+def test_learned_encoder_does_not_collapse_in_a_tiny_run(tiny_grip_dataset):
+    root, repo_id = tiny_grip_dataset
+    samples = load_samples(root, repo_id, tiny_config())
+    stds, mses = tiny_run(samples)
+    assert stds[-10:].mean() > COLLAPSE_THRESHOLD, stds
+    assert mses[-10:].mean() < mses[:3].mean()  # it learned something meanwhile
+    # control: the same run without the variance/covariance terms collapses toward a constant
+    stds_free, mses_free = tiny_run(samples, vc_var_weight=0.0, vc_cov_weight=0.0)
+    assert stds_free[-10:].mean() < 0.5 * stds[-10:].mean(), (stds_free, stds)
+    assert mses_free[-10:].mean() < mses[-10:].mean()  # ... and "wins" on MSE by doing so
+
+
+def run(cmd, cwd):
+    proc = subprocess.run(cmd, cwd=cwd, env=ENV, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, f"{cmd}\n--- stdout\n{proc.stdout[-3000:]}\n--- stderr\n{proc.stderr[-5000:]}"
+    return proc
+
+
+def test_real_lerobot_train_then_from_pretrained_select_action(tiny_real_export, tmp_path):
+    root, repo_id = tiny_real_export
+    out = tmp_path / "out"
+    run([str(BIN / "lerobot-train"), "--policy.discover_packages_path=policies.deform_wm", "--policy.type=deform_wm",
+         "--policy.device=cpu", "--policy.push_to_hub=false", f"--dataset.repo_id={repo_id}", f"--dataset.root={root}",
+         "--dataset.video_backend=pyav", "--steps=3", "--batch_size=4", "--num_workers=0", f"--output_dir={out}",
+         "--wandb.enable=false", *TINY_FLAGS], cwd=REPO)
+    ckpt = out / "checkpoints" / "last" / "pretrained_model"
+    assert (ckpt / "model.safetensors").is_file() and (ckpt / "config.json").is_file()
+    policy = DeformWMPolicy.from_pretrained(ckpt)
+    assert policy.config.depth == 1 and policy.config.width == 32
+    from lerobot.datasets import LeRobotDatasetMetadata
+
+    stats = LeRobotDatasetMetadata(repo_id, root=root).stats["action"]
+    torch.testing.assert_close(policy.action_low, torch.as_tensor(stats["min"], dtype=torch.float32))
+    from lerobot.datasets import LeRobotDataset
+
+    ds = LeRobotDataset(repo_id, root=root, video_backend="pyav")
+    frame, goal = ds[0][IMAGE_KEY][None], ds[2][IMAGE_KEY][None]  # before grip 1, after grip 2
+    action = policy.select_action({IMAGE_KEY: frame, "observation.images.goal": goal})
+    assert action.shape == (1, 4)
+    assert (action >= policy.action_low).all() and (action <= policy.action_high).all()
+    actions, info = policy.plan(frame, goal)
+    assert actions.shape == (1, 2, 4) and info["final_cost"].shape == (1,)
+
+
+def test_deform_train_writes_curves_and_card(tiny_real_export, tmp_path):
+    root, repo_id = tiny_real_export
+    out = tmp_path / "dt"
+    run([str(BIN / "deform-train"), f"--dataset.repo_id={repo_id}", f"--dataset.root={root}",
+         "--dataset.video_backend=pyav", "--epochs=2", "--batch_size=4", "--num_workers=0", f"--output_dir={out}",
+         *TINY_FLAGS], cwd=tmp_path)  # cwd outside the repo: the console script must find everything
+    curves = json.loads((out / "curves.json").read_text())
+    assert curves["steps_per_epoch"] == 3  # train split: 3 episodes x 3 frames = 9 frames, batch 4
+    assert [p["epoch"] for p in curves["train"]] == [1.0, 2.0]
+    assert [p["epoch"] for p in curves["val"]] == [0.0, 1.0, 2.0]
+    assert all(np.isfinite(p["mse"]) for p in curves["train"] + curves["val"])
+    assert (out / "loss_curves.png").stat().st_size > 1000
+    train_cfg = json.loads((out / "checkpoints" / "last" / "pretrained_model" / "train_config.json").read_text())
+    assert train_cfg["dataset"]["episodes"] == [0, 1, 2] and train_cfg["steps"] == 6
+    card = (out / "checkpoints" / "last" / "pretrained_model" / "README.md").read_text()
+    assert "{{evaluation}}" in card and f"{curves['val'][-1]['mse']:.5f}" in card and "| `depth` | `1` |" in card
