@@ -9,7 +9,7 @@ type `deform_grip` (lerobot's load_plugin imports the package and every submodul
 One env step is one grip. Observations: {"pixels": {"top", "goal"}, "agent_pos"}, which
 lerobot-eval turns into observation.images.top, observation.images.goal and observation.state.
 Success: Chamfer distance (mean-L2 form, see eval.metrics) to the goal below
-`success_threshold` (default 0.02 m), checked after every grip.
+`success_threshold` (default 0.015 m), checked after every grip.
 """
 
 from eval.lerobot_env.configuration import DeformGripEnvConfig  # noqa: F401  (registers "deform_grip")

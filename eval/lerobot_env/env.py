@@ -7,9 +7,10 @@ import numpy as np
 
 GYM_ID = "gym_deform_grip/DeformGrip-v0"
 # Mean-L2 Chamfer (sum of the two directional means, metres) under which a goal counts as reached.
-# Reference scale (notes/simulator.md): two samplings of the same 10k cube differ by ~0.010 and
-# three grips move the cube ~0.030 from its start; 0.02 asks for clearly more than half the way.
-DEFAULT_SUCCESS_THRESHOLD = 0.02
+# Measured on the default goal set (5 goals of 4-6 grips, 10k particles, sticky floor): the
+# untouched cube is 0.023 +- 0.004 from the goals (min 0.0155), random grips 0.026 +- 0.004.
+# 0.015 is below every no-op distance: reaching it takes grips that shape the cube like the goal.
+DEFAULT_SUCCESS_THRESHOLD = 0.015
 
 
 class DeformGripEnv(gym.Env):
