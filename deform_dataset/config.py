@@ -147,6 +147,7 @@ class RenderConfig:
 
 @dataclass
 class EpisodeConfig:
-    grips: int = 3
+    """Recording rates (the number of grips per episode is the export's --grips)."""
+
     fps: int = 13  # control-rate dataset: a 40-step grip lasts 40 / 13 = 3.1 s of recorded time
     grip_fps: int = 1  # grip-level dataset: one frame per grip boundary

@@ -141,7 +141,6 @@ class PlasticineSim:
         c, n = self.cfg, self.cfg.grid_size
         self.n, self.dx, self.dt = n, c.dx, c.resolved_dt
         self.offset = np.array([0.5, 0.5, c.floor_height], dtype=np.float64)
-        self.p_vol = c.cube_size**3 / c.n_particles
         mat = c.material
         # Plain floats: Taichi bakes them into the kernels as constants.
         self.mu, self.lam, self.yield_stress = mat.mu, mat.lam, mat.yield_stress

@@ -33,7 +33,6 @@ def strip_extent(points, action: GripAction) -> float:
 def test_grid_mass_equals_particle_mass(sim):
     sim.reset()
     lo, hi = sim.active_box("test")
-    sim.sort_into_tiles()
     sim.clear_grid(*lo.tolist(), *hi.tolist())
     for colour, n in enumerate(sim.sort_into_tiles()):
         if n:
