@@ -21,7 +21,6 @@ REPO = Path(__file__).resolve().parent.parent
 
 def measure(threads: int, which: str, steps: int) -> dict:
     """One process per measurement: Taichi's thread count is fixed at ti.init."""
-    import numpy as np
     import taichi as ti
 
     from deform_dataset.config import SimConfig
