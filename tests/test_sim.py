@@ -162,3 +162,21 @@ def test_render_shows_plasticine_fingers_and_floor(sim):
     finger = img[128, int(128 + 0.15 / 0.5 * 256)].astype(int)  # finger at x = +0.15 m
     assert finger.max() < 90
     sim.park_fingers()
+
+
+def test_cell_centres_world_match_the_rendered_image(sim):
+    """The policy's gripper-frame features place patches with cell_centres_world: a finger seen
+    at a cell of the image must be where that function says the cell is."""
+    from deform_dataset.render import cell_centres_world
+
+    sim.reset()
+    sim.set_fingers((0.05, 0.03, 0.02, math.pi / 2, 0.3))  # fingers at (0.05, 0.18), (0.05, -0.12): no mirror fits
+    img = sim.render()
+    cells = 16
+    centres = cell_centres_world(sim.renderer.cfg.view_size, cells)
+    step = img.shape[0] // cells
+    dark = img.reshape(cells, step, cells, step, 3).mean(axis=(1, 3, 4)).ravel() < 90
+    near_finger = np.minimum(np.hypot(*(centres - (0.05, 0.18)).T), np.hypot(*(centres - (0.05, -0.12)).T))
+    cell = sim.renderer.cfg.view_size / cells  # a mirrored axis would put them >= 0.06 m off
+    assert dark.any() and (near_finger[dark] < 1.2 * cell).all(), near_finger[dark]
+    sim.park_fingers()
