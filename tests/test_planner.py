@@ -76,7 +76,7 @@ def test_plan_api_units_bounds_and_batching(policy):
     # final_cost is the latent cost of the returned plan
     z_goal = policy.encode(goal)
     pred = policy.rollout(cur, actions)
-    cost = ((pred[:, -1] - z_goal) ** 2).mean(dim=(1, 2)).numpy()
+    cost = policy.latent_cost(pred[:, -1], z_goal).numpy()
     np.testing.assert_allclose(info["final_cost"], cost, rtol=0.05, atol=1e-3)  # bf16 planning vs fp32 check
 
 

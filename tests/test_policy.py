@@ -43,6 +43,8 @@ def test_config_errors_name_the_field():
         tiny_config(encoder_input_size=50)
     with pytest.raises(ValueError, match="cem_elites"):
         tiny_config(cem_elites=99)
+    with pytest.raises(ValueError, match="cem_cost_pool"):
+        tiny_config(cem_cost_pool=5)  # 56 px / 14 = 4 patches per side
 
 
 def test_save_load_round_trip(tmp_path):
@@ -63,7 +65,7 @@ def test_forward_backward_shapes():
     batch = make_batch()
     loss, info = policy.forward(batch)
     assert loss.ndim == 0 and torch.isfinite(loss)
-    assert {"mse", "embed_std", "embed_std_min", "vc_var", "vc_cov"} <= info.keys()
+    assert {"mse", "copy_mse", "embed_std", "embed_std_min", "vc_var", "vc_cov"} <= info.keys()
     loss.backward()
     assert policy.encoder.proj.weight.grad is not None and policy.encoder.proj.weight.grad.abs().sum() > 0
     assert all(p.grad is not None for p in policy.dynamics.parameters())
@@ -75,10 +77,58 @@ def test_forward_backward_shapes():
     assert pred.shape == (2, 5, 16, 32)
 
 
+def test_latent_cost_pools_patch_windows():
+    policy = DeformWMPolicy(tiny_config(cem_cost_pool=2))  # 4 x 4 patches -> 2 x 2 windows
+    z_goal = torch.zeros(1, 16, 32)
+    checker = torch.zeros(1, 4, 4, 32)
+    checker[:, ::2, ::2], checker[:, 1::2, 1::2] = 1.0, 1.0  # +1 / 0 alternating: every window averages 0.5
+    checker = checker.reshape(1, 16, 32)
+    assert policy.latent_cost(checker, z_goal).item() == pytest.approx(0.25)
+    shifted = checker.reshape(1, 4, 4, 32).roll(1, dims=2).reshape(1, 16, 32)  # texture moved: same pooled cost
+    assert policy.latent_cost(shifted, z_goal).item() == pytest.approx(0.25)
+    policy.config.cem_cost_pool = 1  # per patch: the paper's cost, half the entries are 1
+    assert policy.latent_cost(checker, z_goal).item() == pytest.approx(0.5)
+    block = torch.zeros(1, 4, 4, 32)
+    block[:, :2, :2] = 1.0  # one whole window changed: pooling keeps it
+    policy.config.cem_cost_pool = 2
+    assert policy.latent_cost(block.reshape(1, 16, 32), z_goal).item() == pytest.approx(0.25)
+
+
+def test_predict_delta_starts_as_no_change_and_reconstruction_trains_the_encoder():
+    policy = DeformWMPolicy(tiny_config(predict_delta=True, recon_weight=1.0))
+    batch = make_batch()
+    z = policy.encode(batch["observation.images.top"][:, 0])
+    torch.testing.assert_close(policy.rollout(z, torch.rand(2, 3, 4) * 0.1)[:, -1], z)  # zero-initialised head
+    loss, info = policy.forward(batch)
+    assert info["recon"] > 0 and loss.item() > info["mse"]
+    loss.backward()
+    assert policy.patch_decoder.weight.grad.abs().sum() > 0
+    assert policy.encoder.proj.weight.grad.abs().sum() > 0
+    assert DeformWMPolicy(tiny_config(recon_weight=0.0)).patch_decoder is None  # no decoder tensors when off
+
+
+def test_grip_features_put_patches_in_the_gripper_frame():
+    import math
+
+    stats = {"action": {"min": torch.tensor([-0.1, -0.1, 0.0, -math.pi / 2]),
+                        "max": torch.tensor([0.1, 0.1, 0.12, math.pi / 2])}}
+    policy = DeformWMPolicy(tiny_config(), dataset_stats=stats)  # 4 x 4 patches over 0.5 m
+    xy = policy.patch_xy  # (16, 2) world centres, raster order: row 0 is +y
+    assert xy[0].tolist() == pytest.approx([-0.1875, 0.1875]) and xy[15].tolist() == pytest.approx([0.1875, -0.1875])
+    grip = torch.tensor([[[0.0625, 0.0625, 0.06, math.pi / 2]]])  # over patch 6, fingers along +-y
+    f = policy.grip_features(policy.normalize_actions(grip))[0, 0]  # (16, 3): along, across, depth
+    assert f[6, :2].abs().max() < 1e-5 and f[:, 2].abs().max() < 1e-5  # depth 0.06 is mid-range: 0
+    assert f[2, 0] > 0 and abs(f[2, 1]) < 1e-5  # patch 2 is +y of it: along the finger axis
+    assert abs(f[5, 0]) < 1e-5 and f[5, 1] > 0  # patch 5 is -x of it: across (axis (0, 1) x -> -x)
+    flipped = policy.grip_features(policy.normalize_actions(grip * torch.tensor([1, 1, 1, -1.0])))[0, 0]
+    torch.testing.assert_close(flipped[:, 0], -f[:, 0])  # r and r - pi: the same grip, "along" flips
+
+
 def test_frame_causal_mask_and_padding():
     torch.manual_seed(0)
-    dyn = DeformWMPolicy(tiny_config()).dynamics.eval()
-    z, a = torch.randn(2, 3, 16, 32), torch.randn(2, 3, 4)
+    # predict_delta off: its zero-initialised head would make every output equal its input here
+    dyn = DeformWMPolicy(tiny_config(predict_delta=False)).eval().predict_next
+    z, a = torch.randn(2, 3, 16, 32), torch.rand(2, 3, 4) * 2 - 1
     out = dyn(z, a)
     z2, a2 = z.clone(), a.clone()
     z2[:, 2] += 5.0

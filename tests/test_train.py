@@ -52,13 +52,16 @@ def tiny_run(samples, steps=70, **overrides):
 def test_learned_encoder_does_not_collapse_in_a_tiny_run(tiny_grip_dataset):
     root, repo_id = tiny_grip_dataset
     samples = load_samples(root, repo_id, tiny_config())
-    stds, mses = tiny_run(samples)
-    assert stds[-10:].mean() > COLLAPSE_THRESHOLD, stds
-    assert mses[-10:].mean() < mses[:3].mean()  # it learned something meanwhile
-    # control: the same run without the variance/covariance terms collapses toward a constant
-    stds_free, mses_free = tiny_run(samples, vc_var_weight=0.0, vc_cov_weight=0.0)
-    assert stds_free[-10:].mean() < 0.5 * stds[-10:].mean(), (stds_free, stds)
-    assert mses_free[-10:].mean() < mses[-10:].mean()  # ... and "wins" on MSE by doing so
+    stds_vc, mses_vc = tiny_run(samples, recon_weight=0.0, vc_var_weight=1.0, vc_cov_weight=0.04)  # VICReg
+    assert stds_vc[-10:].mean() > COLLAPSE_THRESHOLD, stds_vc
+    assert mses_vc[-10:].mean() < mses_vc[:3].mean()  # it learned something meanwhile
+    stds, mses = tiny_run(samples)  # the default, patch reconstruction: the embeddings contract
+    # (0.055 here, measured; 0.58 at step 200 of the paper-size run) but stay apart ...
+    # control: the same run with neither term collapses toward a constant
+    stds_free, mses_free = tiny_run(samples, recon_weight=0.0, vc_var_weight=0.0, vc_cov_weight=0.0)
+    assert stds_free[-10:].mean() < 0.5 * stds[-10:].mean(), (stds_free, stds)  # ... 3x the control's
+    assert stds_free[-10:].mean() < 0.5 * stds_vc[-10:].mean(), (stds_free, stds_vc)
+    assert mses_free[-10:].mean() < mses_vc[-10:].mean()  # ... and "wins" on MSE by doing so
 
 
 def run(cmd, cwd):
@@ -104,6 +107,7 @@ def test_deform_train_writes_curves_and_card(tiny_real_export, tmp_path):
     assert [p["epoch"] for p in curves["train"]] == [1.0, 2.0]
     assert [p["epoch"] for p in curves["val"]] == [0.0, 1.0, 2.0]
     assert all(np.isfinite(p["mse"]) for p in curves["train"] + curves["val"])
+    assert all(p["copy_mse"] > 0 for p in curves["val"])  # the no-change baseline, in the same latents
     assert (out / "loss_curves.png").stat().st_size > 1000
     train_cfg = json.loads((out / "checkpoints" / "last" / "pretrained_model" / "train_config.json").read_text())
     assert train_cfg["dataset"]["episodes"] == [0, 1, 2] and train_cfg["steps"] == 6

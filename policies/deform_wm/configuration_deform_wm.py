@@ -1,8 +1,12 @@
 """DeformWMConfig: every constant of the world-model policy (encoder, dynamics, loss, CEM).
 
-Registered as LeRobot policy type ``deform_wm``. The defaults are the paper's preset
-(depth 6, width 384, AdamW lr 1e-4, batch 8, 10 epochs, history 3, CEM 16 x 20); tests
-override them with tiny values. Choices the paper leaves open, fixed here:
+Registered as LeRobot policy type ``deform_wm``. The sizes are the paper's (depth 6, width
+384, batch 8, 10 epochs, history 3, CEM 16 x 20); tests override them with tiny values. Five
+defaults differ from the paper because they measurably plan better on its protocol (the
+policy README has the figures; each can be switched back): a patch-reconstruction loss for
+the learned encoder, gripper-frame action features, residual (delta) prediction, AdamW 5e-4
+with warmup and cosine decay (the paper: 1e-4 constant) and a cost on 2 x 2 patch averages.
+Choices the paper leaves open, fixed here:
 - 6 heads of 64 (SDPA's fast path prefers head dim 64) and MLP 4 x 384 = 1536;
 - the policy normalises actions itself (min-max to [-1, 1] from the dataset stats it
   stores as buffers), so the processor pipeline uses IDENTITY everywhere and
@@ -14,10 +18,13 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+from deform_dataset.config import RenderConfig
 from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamWConfig
+from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
 
 ENCODERS = ("learned", "dinov2")
+SCHEDULES = ("constant", "cosine")
 CEM_COSTS = ("final", "sum")
 
 
@@ -52,10 +59,15 @@ class DeformWMConfig(PreTrainedConfig):
     encoder_random_init: bool = False  # dinov2 with random weights: tests only, never silent
     feature_cache_size: int = 4096  # frozen-encoder features cached per distinct frame
 
-    # --- anti-collapse (learned encoder only): VICReg variance + covariance terms -------
+    # --- anti-collapse (learned encoder only) -----------------------------------------
+    # A linear patch decoder (latent -> the encoder's standardised 14x14 RGB patch) trained on
+    # the same latents: a constant embedding cannot reconstruct, and latent distances stay
+    # close to pixel distances (which follow Chamfer distance; VICReg's whitening does not).
+    recon_weight: float = 1.0
+    # VICReg variance + covariance terms, the alternative (off by default; 1.0 / 0.04 is VICReg's ratio).
     vc_std_target: float = 1.0  # hinge: per-dimension std over the batch must reach this
-    vc_var_weight: float = 1.0
-    vc_cov_weight: float = 0.04
+    vc_var_weight: float = 0.0
+    vc_cov_weight: float = 0.0
 
     # --- dynamics (ViT predictor, frame-causal, no CLS / pooling) ----------------------
     depth: int = 6
@@ -64,6 +76,12 @@ class DeformWMConfig(PreTrainedConfig):
     mlp_dim: int = 1536
     action_embed_hidden: int = 128
     dropout: float = 0.0
+    # Also embed every patch's position in the gripper's frame (along / across the finger axis,
+    # and the grip depth): the grip acts locally, and 150 transitions are too few for the ViT to
+    # learn from a global 4-d action which patches it touches. Needs the camera's field of view.
+    gripper_frame_actions: bool = True
+    camera_view_size: float = RenderConfig.view_size  # m of floor across the image (the renderer's)
+    predict_delta: bool = True  # dynamics predicts z_{t+1} - z_t (head zero-initialised: starts as "no change")
     train_bf16: bool = True  # bf16 autocast inside forward (AMX on CPU, ~2x); loss in fp32
 
     # --- CEM planner -------------------------------------------------------------------
@@ -76,22 +94,34 @@ class DeformWMConfig(PreTrainedConfig):
     cem_min_std: float = 0.05
     cem_momentum: float = 0.0  # fraction of the previous mean/std kept at each update
     cem_cost: str = "final"  # "final": ||z_T - z_goal||^2, "sum": summed over the T steps
+    # Side of the square window of patches averaged before the cost (1: per-patch, the paper's).
+    # Per-patch distances of the learned encoder are dominated by surface texture; averaging
+    # 2 x 2 patches keeps the silhouette (benchmarks/latent_cost_alignment.py measures this).
+    cem_cost_pool: int = 2
     plan_bf16: bool = True  # bf16 autocast for planning, rollouts and the frozen encoder
     plan_microbatch: int = 16  # rollouts per forward (goals x samples flattened); 16 measured best (benchmarks)
     warm_start: bool = True
     seed: int | None = None  # planner RNG seed; None: torch's global RNG
 
     # --- training preset (lerobot-train reads these through get_optimizer_preset) --------
-    optimizer_lr: float = 1e-4
+    optimizer_lr: float = 5e-4  # peak lr of the schedule (the paper: 1e-4 constant)
     optimizer_weight_decay: float = 1e-2
     optimizer_grad_clip_norm: float = 1.0
+    optimizer_schedule: str = "cosine"  # "cosine": linear warmup, cosine decay | "constant" (the paper's)
+    optimizer_warmup_fraction: float = 0.05  # of the run's steps (cosine only)
+    optimizer_final_lr_fraction: float = 0.05  # lr at the last step / optimizer_lr (cosine only)
 
     def __post_init__(self):
         super().__post_init__()
         if self.encoder not in ENCODERS:
             raise ValueError(f"policy.encoder={self.encoder!r}: expected one of {ENCODERS}")
+        if self.optimizer_schedule not in SCHEDULES:
+            raise ValueError(f"policy.optimizer_schedule={self.optimizer_schedule!r}: expected one of {SCHEDULES}")
         if self.cem_cost not in CEM_COSTS:
             raise ValueError(f"policy.cem_cost={self.cem_cost!r}: expected one of {CEM_COSTS}")
+        side = self.encoder_input_size // self.patch_size
+        if not 1 <= self.cem_cost_pool <= side:
+            raise ValueError(f"policy.cem_cost_pool={self.cem_cost_pool}: expected 1..{side} (patches per side)")
         if self.encoder_input_size % self.patch_size:
             raise ValueError(
                 f"policy.encoder_input_size={self.encoder_input_size} is not a multiple of "
@@ -139,8 +169,15 @@ class DeformWMConfig(PreTrainedConfig):
             grad_clip_norm=self.optimizer_grad_clip_norm,
         )
 
-    def get_scheduler_preset(self) -> None:
-        return None
+    def get_scheduler_preset(self) -> CosineDecayWithWarmupSchedulerConfig | None:
+        if self.optimizer_schedule == "constant":
+            return None
+        # LeRobot rescales warmup and decay to the run's --steps when they exceed it: a horizon
+        # longer than any run makes the schedule "warmup fraction, then cosine to the end".
+        horizon = 1_000_000
+        return CosineDecayWithWarmupSchedulerConfig(
+            num_warmup_steps=round(self.optimizer_warmup_fraction * horizon), num_decay_steps=horizon,
+            peak_lr=self.optimizer_lr, decay_lr=self.optimizer_lr * self.optimizer_final_lr_fraction)
 
     def validate_features(self) -> None:
         if self.image_key not in self.image_features:

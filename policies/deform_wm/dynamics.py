@@ -2,12 +2,14 @@
 
 No CLS token, no pooling. Tokens = projected patch latents + learned spatial and temporal
 position embeddings + the action embedding of their frame (an MLP of the 4-d grip, added
-to every patch of that frame). Attention is frame-causal through PyTorch SDPA: a patch sees
+to every patch of that frame; optionally plus an MLP of each patch's position in the gripper's
+frame). Attention is frame-causal through PyTorch SDPA: a patch sees
 every patch of its own and earlier frames, and never a frame flagged as padding (its own
 frame stays visible so a padded row is never empty). Because padded frames are invisible,
 running on the valid frames alone (placed at the LAST temporal positions, as training pads
 at the front) gives the same outputs: the rollouts use this to skip padded tokens.
-Output at frame position i is the prediction of frame i+1 (teacher forcing in training).
+Output at frame position i is the prediction of frame i+1 (teacher forcing in training); with
+``predict_delta`` the head gives the change z_{i+1} - z_i, added to the input latent.
 """
 
 from __future__ import annotations
@@ -37,17 +39,25 @@ class Block(nn.Module):
 
 class LatentDynamics(nn.Module):
     def __init__(self, latent_dim: int, n_patches: int, n_history: int, action_dim: int, width: int,
-                 depth: int, heads: int, mlp_dim: int, action_hidden: int, dropout: float = 0.0):
+                 depth: int, heads: int, mlp_dim: int, action_hidden: int, dropout: float = 0.0,
+                 predict_delta: bool = False, grip_features: int = 0):
         super().__init__()
-        self.n_patches, self.n_history = n_patches, n_history
+        self.n_patches, self.n_history, self.predict_delta = n_patches, n_history, predict_delta
         self.latent_in = nn.Linear(latent_dim, width)
         self.spatial_pos = nn.Parameter(torch.randn(1, 1, n_patches, width) * 0.02)
         self.temporal_pos = nn.Parameter(torch.randn(1, n_history, 1, width) * 0.02)
         self.action_encoder = nn.Sequential(nn.Linear(action_dim, action_hidden), nn.GELU(),
                                             nn.Linear(action_hidden, width))
+        self.grip_encoder = None  # per-patch features of the action (gripper frame), if given
+        if grip_features:
+            self.grip_encoder = nn.Sequential(nn.Linear(grip_features, action_hidden), nn.GELU(),
+                                              nn.Linear(action_hidden, width))
         self.blocks = nn.ModuleList(Block(width, heads, mlp_dim, dropout) for _ in range(depth))
         self.norm = nn.LayerNorm(width)
         self.head = nn.Linear(width, latent_dim)
+        if predict_delta:  # start from "the grip changes nothing", the right prior for most patches
+            nn.init.zeros_(self.head.weight)
+            nn.init.zeros_(self.head.bias)
 
     def attention_mask(self, frame_valid: torch.Tensor) -> torch.Tensor:
         """(B, F) bool -> (B, 1, F*N, F*N) bool: True where a query token may attend a key."""
@@ -59,9 +69,10 @@ class LatentDynamics(nn.Module):
         n = self.n_patches
         return allowed.repeat_interleave(n, 1).repeat_interleave(n, 2)[:, None]
 
-    def forward(self, z: torch.Tensor, actions: torch.Tensor, frame_valid: torch.Tensor | None = None
-                ) -> torch.Tensor:
-        """z (B, F, N, D), actions (B, F, A) normalised, frame_valid (B, F) -> (B, F, N, D).
+    def forward(self, z: torch.Tensor, actions: torch.Tensor, frame_valid: torch.Tensor | None = None,
+                grip_feats: torch.Tensor | None = None) -> torch.Tensor:
+        """z (B, F, N, D), actions (B, F, A) normalised, frame_valid (B, F), grip_feats (B, F, N, G)
+        per-patch action features (when built with grip_features) -> (B, F, N, D).
 
         F <= n_history; the F frames take the last F temporal positions (the newest frame is
         always at position n_history - 1, exactly as in training windows).
@@ -72,8 +83,12 @@ class LatentDynamics(nn.Module):
         if frame_valid is None:  # all frames real: one mask shared by the whole batch
             frame_valid = torch.ones(1, f, dtype=torch.bool, device=z.device)
         x = self.latent_in(z) + self.spatial_pos + self.temporal_pos[:, self.n_history - f:]
-        x = (x + self.action_encoder(actions)[:, :, None]).reshape(b, f * n, -1)
+        x = x + self.action_encoder(actions)[:, :, None]
+        if self.grip_encoder is not None:
+            x = x + self.grip_encoder(grip_feats)
+        x = x.reshape(b, f * n, -1)
         mask = self.attention_mask(frame_valid)
         for block in self.blocks:
             x = block(x, mask)
-        return self.head(self.norm(x)).reshape(b, f, n, -1)
+        out = self.head(self.norm(x)).reshape(b, f, n, -1)
+        return z + out if self.predict_delta else out

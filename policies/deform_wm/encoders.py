@@ -45,12 +45,15 @@ class LearnedPatchEncoder(nn.Module):
         self.proj = nn.Linear(3 * patch_size * patch_size, latent_dim)
         self.norm = nn.LayerNorm(latent_dim)
 
-    def forward(self, images: torch.Tensor) -> torch.Tensor:
+    def patches(self, images: torch.Tensor) -> torch.Tensor:
+        """(B, 3, H, W) in [0, 1] -> standardised patches (B, N, 3*p*p) in raster order."""
         x = self.prep(images)
         p = self.patch_size
-        b, c, h, w = x.shape  # (B, 3, H, W) -> (B, N, 3*p*p), patches in raster order
-        x = x.reshape(b, c, h // p, p, w // p, p).permute(0, 2, 4, 1, 3, 5).reshape(b, -1, c * p * p)
-        return self.norm(self.proj(x))
+        b, c, h, w = x.shape
+        return x.reshape(b, c, h // p, p, w // p, p).permute(0, 2, 4, 1, 3, 5).reshape(b, -1, c * p * p)
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        return self.norm(self.proj(self.patches(images)))
 
 
 # ---- DINOv2 ViT-S/14 with the official module names ------------------------------------

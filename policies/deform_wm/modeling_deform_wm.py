@@ -39,10 +39,12 @@ from contextlib import nullcontext
 import numpy as np
 import torch
 import torch.nn.functional as F
-from torch import Tensor
+from torch import Tensor, nn
 
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION
+
+from deform_dataset.render import cell_centres_world
 
 from .configuration_deform_wm import DeformWMConfig
 from .dynamics import LatentDynamics
@@ -86,7 +88,15 @@ class DeformWMPolicy(PreTrainedPolicy):
             load_dinov2_weights(self.encoder, config.encoder_weights)
         self.dynamics = LatentDynamics(
             config.latent_dim, config.n_patches, config.n_history, len(config.action_low), config.width,
-            config.depth, config.n_heads, config.mlp_dim, config.action_embed_hidden, config.dropout)
+            config.depth, config.n_heads, config.mlp_dim, config.action_embed_hidden, config.dropout,
+            config.predict_delta, 3 if config.gripper_frame_actions else 0)
+        side = config.encoder_input_size // config.patch_size
+        self.register_buffer("patch_xy", torch.from_numpy(cell_centres_world(config.camera_view_size, side)).float(),
+                             persistent=False)
+        # Training-only linear patch decoder of the learned encoder (policy.recon_weight).
+        self.patch_decoder = None
+        if config.encoder == "learned" and config.recon_weight > 0:
+            self.patch_decoder = nn.Linear(config.latent_dim, 3 * config.patch_size**2)
         low, high = torch.tensor(config.action_low), torch.tensor(config.action_high)
         if dataset_stats is not None and ACTION in dataset_stats:
             low = torch.as_tensor(np.asarray(dataset_stats[ACTION]["min"]), dtype=torch.float32).flatten()
@@ -124,6 +134,24 @@ class DeformWMPolicy(PreTrainedPolicy):
     def unnormalize_actions(self, a: Tensor) -> Tensor:
         a = (a.clamp(-1, 1) + 1) / 2 * (self.action_high - self.action_low) + self.action_low
         return torch.minimum(torch.maximum(a, self.action_low), self.action_high)  # no float overshoot
+
+    def grip_features(self, a: Tensor) -> Tensor:
+        """Normalised grips (B, F, 4) -> every patch centre in the gripper's frame (B, F, N, 3):
+        along and across the finger axis, in units of the action range's half-width, and the
+        normalised depth. r and r + pi give the same features up to the sign of "along"."""
+        world = self.unnormalize_actions(a)
+        rel = self.patch_xy - world[..., None, :2]  # (B, F, N, 2)
+        axis = torch.stack([torch.cos(world[..., 3]), torch.sin(world[..., 3])], dim=-1)[..., None, :]
+        along = (rel * axis).sum(-1)
+        across = rel[..., 1] * axis[..., 0] - rel[..., 0] * axis[..., 1]
+        scale = ((self.action_high[:2] - self.action_low[:2]).max() / 2).clamp_min(1e-6)
+        depth = a[..., None, 2].expand_as(along)
+        return torch.stack([along / scale, across / scale, depth], dim=-1)
+
+    def predict_next(self, z: Tensor, a: Tensor, frame_valid: Tensor | None = None) -> Tensor:
+        """The dynamics on latents (B, F, N, D) and normalised grips (B, F, 4)."""
+        feats = self.grip_features(a) if self.config.gripper_frame_actions else None
+        return self.dynamics(z, a, frame_valid, feats)
 
     @property
     def device(self) -> torch.device:
@@ -177,23 +205,53 @@ class DeformWMPolicy(PreTrainedPolicy):
         with _autocast(frames.device, cfg.train_bf16):
             z = self.encode_frames(frames.flatten(0, 1)).reshape(b, f1, cfg.n_patches, -1)
             valid_in = ~frame_pad[:, :h] & ~action_pad
-            pred = self.dynamics(z[:, :h], actions, valid_in)
+            pred = self.predict_next(z[:, :h], actions, valid_in)
         valid = (valid_in & ~frame_pad[:, 1:]).float()  # (B, H): input, action and target real
         err = (pred.float() - z[:, 1:].float()).pow(2).mean(dim=(2, 3))
         per_sample = (err * valid).sum(1) / valid.sum(1).clamp_min(1)
         mse = (err * valid).sum() / valid.sum().clamp_min(1)
+        # the "nothing changes" predictor z_{i+1} = z_i: a model that does not beat it learned no dynamics
+        copy_err = (z[:, :h].float() - z[:, 1:].float()).detach().pow(2).mean(dim=(2, 3))
+        copy_mse = (copy_err * valid).sum() / valid.sum().clamp_min(1)
         real_tokens = z[~frame_pad].float()  # (M, N, D) unpadded frames
         std = embedding_std(real_tokens.detach())
-        info = {"mse": mse.item(), "embed_std": std.mean().item(), "embed_std_min": std.min().item()}
+        info = {"mse": mse.item(), "copy_mse": copy_mse.item(), "embed_std": std.mean().item(), "embed_std_min": std.min().item()}
         loss, extra = mse, 0.0
         if cfg.encoder == "learned":
             var_loss, cov_loss = vicreg_terms(real_tokens.reshape(-1, real_tokens.shape[-1]), cfg.vc_std_target)
             extra = cfg.vc_var_weight * var_loss + cfg.vc_cov_weight * cov_loss
             loss = mse + extra
             info |= {"vc_var": var_loss.item(), "vc_cov": cov_loss.item()}
+            if self.patch_decoder is not None:
+                recon = self.patch_reconstruction_loss(frames.flatten(0, 1)[~frame_pad.flatten()],
+                                                       z.flatten(0, 1)[~frame_pad.flatten()])
+                extra = extra + cfg.recon_weight * recon
+                loss = mse + extra
+                info["recon"] = recon.item()
         if reduction == "none":
             return per_sample + extra, info
         return loss, info
+
+    def latent_cost(self, z: Tensor, z_goal: Tensor) -> Tensor:
+        """Planning cost: MSE between patch latents (..., N, D) after averaging
+        ``cem_cost_pool`` x ``cem_cost_pool`` windows of the patch grid -> (...)."""
+        k = self.config.cem_cost_pool
+        z, z_goal = torch.broadcast_tensors(z.float(), z_goal.float())
+        if k > 1:
+            lead, (n, d) = z.shape[:-2], z.shape[-2:]
+            side = int(round(n**0.5))
+
+            def pool(x: Tensor) -> Tensor:
+                grid = x.reshape(-1, side, side, d).permute(0, 3, 1, 2)
+                return F.avg_pool2d(grid, k, ceil_mode=True).flatten(2).transpose(1, 2).reshape(*lead, -1, d)
+
+            z, z_goal = pool(z), pool(z_goal)
+        return (z - z_goal).pow(2).mean(dim=(-2, -1))
+
+    def patch_reconstruction_loss(self, images: Tensor, z: Tensor) -> Tensor:
+        """MSE of the linear decoder's patches (M, N, 3*p*p) to the encoder's own input patches."""
+        target = self.encoder.patches(images).float()
+        return (self.patch_decoder(z.float()) - target).pow(2).mean()
 
     # ---- rollouts --------------------------------------------------------------------
     def _rollout_normalized(self, z_hist: Tensor, a_hist: Tensor, actions: Tensor) -> Tensor:
@@ -204,7 +262,7 @@ class DeformWMPolicy(PreTrainedPolicy):
         zs, acts, preds = z_hist, a_hist, []
         for k in range(actions.shape[1]):
             acts = torch.cat([acts, actions[:, k : k + 1]], dim=1)
-            nxt = self.dynamics(zs[:, -n_hist:], acts[:, -n_hist:])[:, -1]
+            nxt = self.predict_next(zs[:, -n_hist:], acts[:, -n_hist:])[:, -1]
             preds.append(nxt)
             zs = torch.cat([zs, nxt[:, None]], dim=1)
         return torch.stack(preds, dim=1)
@@ -249,7 +307,7 @@ class DeformWMPolicy(PreTrainedPolicy):
                 idx = torch.arange(lo, min(lo + micro, b * s), device=flat.device) // s
                 with _autocast(self.device, cfg.plan_bf16):
                     pred = self._rollout_normalized(z_hist[idx], a_hist[idx], flat[lo : lo + micro]).float()
-                sq = (pred - z_goal[idx, None]).pow(2).mean(dim=(2, 3))  # (m, T)
+                sq = self.latent_cost(pred, z_goal[idx, None])  # (m, T)
                 costs.append(sq[:, -1] if cfg.cem_cost == "final" else sq.sum(1))
             return torch.cat(costs).reshape(b, s)
 

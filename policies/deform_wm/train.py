@@ -118,7 +118,7 @@ class CurveRecorder:
 
     def __init__(self, facts: dict):
         self.facts, self.cfg, self.val_loader = facts, None, None
-        self.step, self.train_mse, self.val = 0, [], []  # val: (step, mse)
+        self.step, self.train_mse, self.val = 0, [], []  # val: (step, (mse, no-change mse))
 
     def make_datasets(self, original):
         def wrapped(cfg):
@@ -151,14 +151,14 @@ class CurveRecorder:
         was_training = policy.training
         policy.eval()
         device = next(policy.parameters()).device
-        total, count = 0.0, 0
+        total, total_copy, count = 0.0, 0.0, 0
         for batch in tqdm(self.val_loader, desc="val", leave=False):
             batch = {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
             _, info = policy.forward(batch)
             n = len(batch["index"])
-            total, count = total + info["mse"] * n, count + n
+            total, total_copy, count = total + info["mse"] * n, total_copy + info["copy_mse"] * n, count + n
         policy.train(was_training)
-        return total / max(count, 1)
+        return total / max(count, 1), total_copy / max(count, 1)
 
     def update_policy(self, original):
         def wrapped(train_metrics, policy, batch, *args, **kwargs):
@@ -186,7 +186,7 @@ def write_curves(out_dir: Path, rec: CurveRecorder) -> dict:
     train = [{"epoch": (start + i + 1) / spe, "step": start + i + 1,
               "mse": sum(rec.train_mse[i + 1 - spe if i + 1 >= spe else 0 : i + 1]) / min(spe, i + 1)}
              for i in range(len(rec.train_mse)) if (i + 1) % spe == 0 or i + 1 == len(rec.train_mse)]
-    val = [{"epoch": (start + s) / spe, "step": start + s, "mse": m} for s, m in rec.val]
+    val = [{"epoch": (start + s) / spe, "step": start + s, "mse": m, "copy_mse": c} for s, (m, c) in rec.val]
     path = out_dir / "curves.json"
     curves = {"steps_per_epoch": spe, "train": [], "val": [], "train_step_mse": []}
     if path.is_file() and start > 0:  # resumed: extend the earlier curves
@@ -195,7 +195,9 @@ def write_curves(out_dir: Path, rec: CurveRecorder) -> dict:
     curves["val"] += val
     curves["train_step_mse"] += rec.train_mse
     curves["note"] = ("train: mean teacher-forced MSE of the training steps of each epoch; "
-                      "val: MSE on the dataset's val split after each epoch (epoch 0 = before training)")
+                      "val: MSE on the dataset's val split after each epoch (epoch 0 = before training); "
+                      "copy_mse: the same MSE for predicting 'nothing changes' (z_{t+1} = z_t) in the "
+                      "encoder's latents of that epoch, the baseline a useful model beats")
     path.write_text(json.dumps(curves, indent=2))
     import matplotlib
 
@@ -205,7 +207,12 @@ def write_curves(out_dir: Path, rec: CurveRecorder) -> dict:
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
     for ax, key, title in ((axes[0], "train", "Training MSE"), (axes[1], "val", "Validation MSE")):
         pts = curves[key]
-        ax.plot([p["epoch"] for p in pts], [p["mse"] for p in pts], marker="o")
+        ax.plot([p["epoch"] for p in pts], [p["mse"] for p in pts], marker="o", label="model")
+        if key == "val" and pts and "copy_mse" in pts[-1]:
+            copy = [p for p in pts if "copy_mse" in p]
+            ax.plot([p["epoch"] for p in copy], [p["copy_mse"] for p in copy], ls="--", color="grey",
+                    label="no change (z_t+1 = z_t)")
+            ax.legend()
         ax.set(xlabel="epoch", ylabel="MSE (latent)", title=title)
         ax.grid(alpha=0.3)
     fig.tight_layout()
@@ -219,16 +226,21 @@ def write_model_card(pretrained_dir: Path, cfg, curves: dict, facts: dict) -> Pa
     p = cfg.policy
     final_train = curves["train"][-1]["mse"] if curves["train"] else float("nan")
     final_val = curves["val"][-1]["mse"] if curves["val"] else float("nan")
+    final_copy = curves["val"][-1].get("copy_mse", float("nan")) if curves["val"] else float("nan")
     table = "\n".join(f"| `{k}` | `{v}` |" for k, v in [
         ("encoder", p.encoder), ("encoder_input_size", p.encoder_input_size), ("n_patches", p.n_patches),
         ("latent_dim", p.latent_dim), ("n_history", p.n_history), ("depth", p.depth), ("width", p.width),
-        ("n_heads", p.n_heads), ("mlp_dim", p.mlp_dim), ("optimizer", f"AdamW lr {cfg.optimizer.lr}"),
+        ("n_heads", p.n_heads), ("mlp_dim", p.mlp_dim),
+        ("anti-collapse", f"patch reconstruction x {p.recon_weight}, VICReg var x {p.vc_var_weight} / cov x {p.vc_cov_weight}"),
+        ("predict_delta", p.predict_delta), ("gripper_frame_actions", p.gripper_frame_actions),
+        ("optimizer", f"AdamW lr {cfg.optimizer.lr}, {p.optimizer_schedule} schedule"),
         ("batch_size", cfg.batch_size), ("steps", cfg.steps), ("epochs", facts.get("epochs") or round(cfg.steps / curves["steps_per_epoch"], 2)),
         ("train_bf16", p.train_bf16), ("dataset", f"{cfg.dataset.repo_id} ({cfg.dataset.root})"),
         ("train episodes", len(cfg.dataset.episodes or [])),
-        ("CEM", f"{p.cem_samples} samples x {p.cem_iterations} iterations, top-{p.cem_elites}, horizon {p.horizon}")])
+        ("CEM", f"{p.cem_samples} samples x {p.cem_iterations} iterations, top-{p.cem_elites}, horizon {p.horizon}, "
+                f"cost on {p.cem_cost_pool} x {p.cem_cost_pool} patch averages")])
     values = {"config": "| setting | value |\n|---|---|\n" + table, "final_train_mse": f"{final_train:.5f}",
-              "final_val_mse": f"{final_val:.5f}", "encoder": p.encoder, "repo_id": str(cfg.dataset.repo_id),
+              "final_val_mse": f"{final_val:.5f}", "final_val_copy_mse": f"{final_copy:.5f}", "encoder": p.encoder, "repo_id": str(cfg.dataset.repo_id),
               "steps": str(cfg.steps)}
     for key, value in values.items():
         template = template.replace("{{" + key + "}}", value)
