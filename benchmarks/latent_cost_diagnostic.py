@@ -1,6 +1,6 @@
 """Is the world model or the search the bottleneck? For each goal, the model's own latent cost
-||f(z_start, a) - z_goal||^2 of: the untouched cube, the goal's true grips, their first T, and
-the plan deform-eval executed. If the true grips do not score clearly better than no-op, CEM
+(policy.latent_cost, the planner's) of: the untouched cube, the goal's true grips, their
+first T, and the plan deform-eval executed. If the true grips do not score clearly better than no-op, CEM
 is optimising a landscape that cannot find the goal, whatever the number of samples.
 
     .venv/bin/python benchmarks/latent_cost_diagnostic.py EVAL_DIR CHECKPOINT_RUN [CHECKPOINT_RUN ...]
@@ -39,9 +39,9 @@ def main() -> None:
 
             def cost(actions) -> float:
                 z = policy.rollout(start[None], torch.tensor(np.asarray(actions, np.float32))[None])
-                return float(((z[:, -1] - z_goal) ** 2).mean())
+                return float(policy.latent_cost(z[:, -1], z_goal).mean())
 
-            noop = float(((policy.encode(start[None]) - z_goal) ** 2).mean())
+            noop = float(policy.latent_cost(policy.encode(start[None]), z_goal).mean())
             plan = np.asarray(row["actions"], np.float32)
             print(f"{Path(run).name}, goal {goal.index}: {noop:.3f} | {cost(goal.actions):.3f} ({len(goal.actions)}) | "
                   f"{cost(goal.actions[:len(plan)]):.3f} | {cost(plan):.3f}  (CD {row['chamfer_l2']:.4f})")

@@ -60,6 +60,7 @@ class PlanArgs:
     samples: int | None = None  # CEM overrides; None: the checkpoint's values
     iterations: int | None = None
     elites: int | None = None
+    cost_pool: int | None = None  # policy.cem_cost_pool override (patch window averaged before the cost)
     seed: int = 0
 
 
@@ -108,6 +109,10 @@ def load_policy(ckpt: Path, args: EvalConfig):
     c.cem_samples = p.samples or c.cem_samples
     c.cem_iterations = p.iterations or c.cem_iterations
     c.cem_elites = min(p.elites or c.cem_elites, c.cem_samples)
+    c.cem_cost_pool = p.cost_pool or c.cem_cost_pool
+    side = c.encoder_input_size // c.patch_size
+    if not 1 <= c.cem_cost_pool <= side:
+        raise ValueError(f"--plan.cost_pool={c.cem_cost_pool}: expected 1..{side} (patches per side of {ckpt})")
     c.seed = p.seed
     torch.manual_seed(p.seed)
     return policy
@@ -352,7 +357,8 @@ def run(args: EvalConfig, flags: set[str] | None = None) -> dict:
             c = policy.config
             kinds[name] = {"kind": "policy", "checkpoint": str(ckpt), "encoder": c.encoder,
                            "cem": {"samples": c.cem_samples, "iterations": c.cem_iterations,
-                                   "elites": c.cem_elites, "horizon": horizon}}
+                                   "elites": c.cem_elites, "cost_pool": c.cem_cost_pool,
+                                   "horizon": horizon}}
         if args.baselines:
             bar.set_postfix_str("baselines")
             per_method |= evaluate_baselines(goal_set, sim, grip_cfg, render_cfg.out_size, args, horizon,

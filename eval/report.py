@@ -111,7 +111,7 @@ def make_figure(path: Path, goal_images: list[np.ndarray], achieved: dict[str, l
             ax.imshow(goal_images[k] if c == 0 else achieved[methods[c - 1]][k])
             ax.set_xticks([]), ax.set_yticks([])
             if k == 0:
-                ax.set_title("goal" if c == 0 else methods[c - 1], fontsize=7)
+                ax.set_title("goal" if c == 0 else methods[c - 1].replace("@", "\n@"), fontsize=7)  # long names: two lines
             if c == 0:
                 ax.set_ylabel(f"goal {k}", fontsize=7)
             else:

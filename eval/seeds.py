@@ -4,8 +4,9 @@
 
 Checkpoints named `deform_wm[<encoder>]@<run>` (one per training seed) are grouped by encoder:
 for each metric, the mean over seeds of the per-seed mean over goals, ± the std over seeds.
-Baselines are shown as they are. The last line checks the quality bar of issue 4 section 9:
-the learned model's mean Chamfer (mean-L2) at most half of random's.
+Baselines are shown as they are. The last lines check the quality bar of issue 4 section 9,
+the learned model's mean Chamfer distance at most half of random's (and below no-op), in both
+forms: the issue does not say which, and they disagree (squaring weighs large misses more).
 """
 
 from __future__ import annotations
@@ -38,11 +39,15 @@ def seeds_table(results: dict) -> str:
             cells.append(f"{vals.mean():.4g} ± {vals.std():.2g}" if len(vals) > 1 else f"{vals.mean():.4g}")
         lines.append(f"| {group} | {len(runs)} | " + " | ".join(cells) + " |")
     out = "\n".join(lines)
-    learned, rnd = summary.get("deform_wm[learned]"), summary.get("random")
+    learned, rnd, noop = summary.get("deform_wm[learned]"), summary.get("random"), summary.get("noop")
     if learned and rnd:
-        ratio = learned["chamfer_l2"] / rnd["chamfer_l2"]
-        out += (f"\n\nlearned / random mean CD (mean-L2): {ratio:.3f} "
-                f"({'meets' if ratio <= 0.5 else 'misses'} the bar of <= 0.5)")
+        out += "\n"
+        for key, form in (("chamfer_l2", "mean-L2"), ("chamfer_sq", "squared, the paper's form")):
+            ratio = learned[key] / rnd[key]
+            out += (f"\nlearned / random mean CD ({form}): {ratio:.3f} "
+                    f"({'meets' if ratio <= 0.5 else 'misses'} the bar of <= 0.5)")
+            if noop:
+                out += f"; learned / noop: {learned[key] / noop[key]:.3f}"
     return out + "\n"
 
 

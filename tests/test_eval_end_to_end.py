@@ -54,7 +54,7 @@ def test_results_json(open_loop, artefacts):
     assert all(len(g["actions"]) == 1 for g in wm["per_goal"])
     assert all(len(g["actions"]) == 2 for g in replay["per_goal"])  # the goal's own 2 grips
     assert wm["mean"]["plan_time_s"] > 0 and wm["mean"]["final_latent_cost"] is not None
-    assert wm["cem"] == {"samples": 4, "iterations": 2, "elites": 2, "horizon": 1}
+    assert wm["cem"] == {"samples": 4, "iterations": 2, "elites": 2, "cost_pool": 2, "horizon": 1}
     # Nearest-neighbour distances are far below 1 m, so d^2 < d: the squared form is the smaller one.
     assert 0 < noop["mean"]["chamfer_sq"] < noop["mean"]["chamfer_l2"]
 
@@ -127,6 +127,14 @@ def test_missing_checkpoint(tmp_path, artefacts):
     _, goals, _ = artefacts
     with pytest.raises(FileNotFoundError, match=r"--policy.path=.*nope: no checkpoint there"):
         main([f"--policy.path={tmp_path / 'nope'}", f"--goals.path={goals}", f"--output_dir={tmp_path / 'o'}"])
+
+
+def test_cost_pool_override_is_checked(tmp_path, artefacts):
+    _, goals, ckpt = artefacts
+    with pytest.raises(ValueError, match=r"--plan.cost_pool=9: expected 1\.\.4"):  # 56 px / 14: 4 patches per side
+        main([f"--policy.path={ckpt}", f"--goals.path={goals}", f"--output_dir={tmp_path / 'o'}",
+              "--plan.cost_pool=9"])
+    assert not (tmp_path / "o" / "results.json").exists()
 
 
 def test_goal_set_with_other_particle_count(tmp_path, artefacts):
