@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # make reproduce: the paper's protocol. 60 episodes (50 train + 10 val) x 3 grips at 10k
-# particles, the paper-size world model (depth 6, width 384, AdamW 1e-4, batch 8, 10 epochs)
+# particles, the paper-size world model (depth 6, width 384, batch 8, 10 epochs; AdamW 5e-4 cosine)
 # for SEEDS training seeds, 5 out-of-distribution goals (4-6 grips), CEM 16 x 20, against the
 # no-op / random / replay baselines. DINOv2 runs too when DINOV2_WEIGHTS points to the
 # official dinov2_vits14_pretrain.pth (nothing is downloaded). ~1 h on 2 CPU cores.
