@@ -18,6 +18,7 @@ import torch
 from scipy.stats import spearmanr
 from tqdm import tqdm
 
+from deform_dataset.export import episode_file
 from eval.evaluate import resolve_checkpoint
 from eval.goals import GoalSet
 from eval.metrics import chamfer_distance
@@ -34,7 +35,7 @@ def load_states(root: Path) -> tuple[torch.Tensor, list[np.ndarray]]:
         s = ds[i]
         ep, k = int(s["episode_index"]), int(s["frame_index"])
         if ep not in cache:
-            cache[ep] = np.load(root / "particles" / f"episode_{ep:06d}.npz")["positions"]
+            cache[ep] = np.load(episode_file(root / "particles", ep))["positions"]
         images.append(s["observation.images.top"])
         particles.append(cache[ep][k])
     return torch.stack(images), particles
@@ -58,9 +59,9 @@ def main() -> None:
     for run in runs:
         policy = DeformWMPolicy.from_pretrained(resolve_checkpoint(run)).eval()
         z = policy.encode(images)
+        z_goals = policy.encode(np.stack([g.image_224 for g in goals.goals]))
         for k in POOLS:
-            policy.config.cem_cost_pool = k
-            costs = [policy.latent_cost(z, policy.encode(g.image_224[None])).numpy() for g in goals.goals]
+            costs = [policy.latent_cost(z, zg, pool=k).numpy() for zg in z_goals]
             report(f"{Path(run).name} pool {k}", cds, costs)
 
 

@@ -42,9 +42,7 @@ def main() -> None:
                 one_step = policy.rollout(z[None, : t + 1], actions[None, t : t + 1],
                                           actions[None, :t] if t else None)[0, -1]
                 for k in POOLS:
-                    policy.config.cem_cost_pool = k
-                    sums[k] += [policy.latent_cost(z[t], z[t + 1]).item(), policy.latent_cost(one_step, z[t + 1]).item(),
-                                policy.latent_cost(open_loop[t], z[t + 1]).item()]
+                    sums[k] += [policy.latent_cost(pred, z[t + 1], pool=k).item() for pred in (z[t], one_step, open_loop[t])]
         for k, (copy, one, open_) in sums.items():
             print(f"{Path(run).name:<28} pool {k}: no-change {copy:.3f}  one-step {one:.3f} (ratio {one / copy:.2f})"
                   f"  open-loop {open_:.3f} (ratio {open_ / copy:.2f})")

@@ -80,6 +80,11 @@ class ExportConfig:
         return json.loads(json.dumps(d, default=str))
 
 
+def episode_file(folder: Path, episode: int) -> Path:
+    """`folder/episode_000123.npz`: the staging cache's episodes and the dataset's `particles/` files."""
+    return Path(folder) / f"episode_{episode:06d}.npz"
+
+
 def splits(cfg: ExportConfig) -> dict[str, str]:
     n_train = cfg.episodes - cfg.val_episodes
     out = {"train": f"0:{n_train}"}
@@ -117,10 +122,10 @@ def _simulate(args: tuple[ExportConfig, int, Path]) -> int:
 
 
 def simulate_all(cfg: ExportConfig, cache: Path) -> None:
-    todo = [i for i in range(cfg.episodes) if not (cache / f"episode_{i:06d}.npz").exists()]
+    todo = [i for i in range(cfg.episodes) if not episode_file(cache, i).exists()]
     if len(todo) < cfg.episodes:
         print(f"resuming: {cfg.episodes - len(todo)} of {cfg.episodes} episodes already simulated in {cache}")
-    jobs = [(cfg, i, cache / f"episode_{i:06d}.npz") for i in todo]
+    jobs = [(cfg, i, episode_file(cache, i)) for i in todo]
     bar = tqdm(total=len(jobs), desc="simulating episodes", unit="ep")
     if cfg.workers == 1 or len(jobs) <= 1:
         for job in jobs:
@@ -154,7 +159,7 @@ def write_datasets(cfg: ExportConfig, cache: Path, grip_root: Path, frames_root:
     (grip_root / "particles").mkdir()
     n_frames = 0
     for i in tqdm(range(cfg.episodes), desc="writing LeRobot datasets", unit="ep"):
-        with np.load(cache / f"episode_{i:06d}.npz") as a:
+        with np.load(episode_file(cache, i)) as a:
             ep = Episode.from_arrays(a)
         for img, state, action in zip(ep.grip_images, ep.grip_states, ep.grip_level_actions):
             grip_ds.add_frame({IMAGE_KEY: img, "observation.state": state, "action": action, "task": TASK})
@@ -164,7 +169,7 @@ def write_datasets(cfg: ExportConfig, cache: Path, grip_root: Path, frames_root:
                 frames_ds.add_frame({IMAGE_KEY: img, "observation.state": state, "action": action, "task": TASK})
             frames_ds.save_episode()
             n_frames += len(ep.frame_images)
-        np.savez(grip_root / "particles" / f"episode_{i:06d}.npz", positions=ep.particles, actions=ep.grip_actions)
+        np.savez(episode_file(grip_root / "particles", i), positions=ep.particles, actions=ep.grip_actions)
     for ds, root in ((grip_ds, grip_root), (frames_ds, frames_root)):
         if ds is None:
             continue

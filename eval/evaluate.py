@@ -33,6 +33,7 @@ from deform_dataset.config import GripConfig, RenderConfig, SimConfig
 from eval import report
 from eval.cards import update_model_card
 from eval.goals import GOAL_SEED_BASE, IGNORED_SIM_FIELDS, GoalSet, action_array, config_diff, make_goal_set, plain_dict
+from eval.metrics import SHAPE_METRICS
 from eval.rollout import config_from_dict, execute_grip, read_dataset_sim_json, start_rollout
 
 log = logging.getLogger("deform-eval")
@@ -110,9 +111,9 @@ def load_policy(ckpt: Path, args: EvalConfig):
     c.cem_iterations = p.iterations or c.cem_iterations
     c.cem_elites = min(p.elites or c.cem_elites, c.cem_samples)
     c.cem_cost_pool = p.cost_pool or c.cem_cost_pool
-    side = c.encoder_input_size // c.patch_size
-    if not 1 <= c.cem_cost_pool <= side:
-        raise ValueError(f"--plan.cost_pool={c.cem_cost_pool}: expected 1..{side} (patches per side of {ckpt})")
+    if not 1 <= c.cem_cost_pool <= c.patches_per_side:
+        raise ValueError(f"--plan.cost_pool={c.cem_cost_pool}: expected 1..{c.patches_per_side} "
+                         f"(patches per side of {ckpt})")
     c.seed = p.seed
     torch.manual_seed(p.seed)
     return policy
@@ -276,7 +277,7 @@ def evaluate_baselines(goal_set, sim, grip_cfg, out_size, args, horizon, recorde
             draws.append(per_goal_entry(g, ro))
             if d == 0:
                 log_rollout(recorder, "random", g, ro)  # the recording shows draw 0; results average all
-        mean = {k: float(np.mean([e[k] for e in draws])) for k in ("chamfer_sq", "chamfer_l2", "image_mse")}
+        mean = {k: float(np.mean([e[k] for e in draws])) for k in SHAPE_METRICS}
         out["random"].append(draws[0] | mean | {"draws": [{k: e[k] for k in mean} | {"actions": e["actions"]}
                                                           for e in draws]})  # figure: draw 0's image
         bar.update(1)

@@ -17,6 +17,9 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
+# What chamfer_both | image_mse report per state: the keys of every results table.
+SHAPE_METRICS = ("chamfer_sq", "chamfer_l2", "image_mse")
+
 
 def _as_cloud(points, name: str) -> np.ndarray:
     pts = np.asarray(points, dtype=np.float64)

@@ -9,8 +9,9 @@ from pathlib import Path
 import numpy as np
 
 from eval.cards import atomic_write_text
+from eval.metrics import SHAPE_METRICS
 
-METRICS = ("chamfer_sq", "chamfer_l2", "image_mse", "plan_time_s", "final_latent_cost")
+METRICS = (*SHAPE_METRICS, "plan_time_s", "final_latent_cost")
 PAPER_TABLE1 = {  # "Learning and planning within a deformable world model", Table 1 (their simulator's units)
     "paper: learned embeddings": {"chamfer": 0.0291, "image_mse": 0.209},
     "paper: DINOv2": {"chamfer": 0.0345, "image_mse": 0.250},

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-KEYS = ("chamfer_sq", "chamfer_l2", "image_mse")
+from eval.metrics import SHAPE_METRICS
 
 
 def group_by_encoder(results: dict) -> dict[str, list[dict]]:
@@ -33,7 +33,7 @@ def seeds_table(results: dict) -> str:
     summary = {}
     for group, runs in group_by_encoder(results).items():
         cells = []
-        for key in KEYS:
+        for key in SHAPE_METRICS:
             vals = np.array([r["mean"][key] for r in runs], float)
             summary.setdefault(group, {})[key] = float(vals.mean())
             cells.append(f"{vals.mean():.4g} ± {vals.std():.2g}" if len(vals) > 1 else f"{vals.mean():.4g}")

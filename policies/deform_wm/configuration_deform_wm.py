@@ -119,9 +119,9 @@ class DeformWMConfig(PreTrainedConfig):
             raise ValueError(f"policy.optimizer_schedule={self.optimizer_schedule!r}: expected one of {SCHEDULES}")
         if self.cem_cost not in CEM_COSTS:
             raise ValueError(f"policy.cem_cost={self.cem_cost!r}: expected one of {CEM_COSTS}")
-        side = self.encoder_input_size // self.patch_size
-        if not 1 <= self.cem_cost_pool <= side:
-            raise ValueError(f"policy.cem_cost_pool={self.cem_cost_pool}: expected 1..{side} (patches per side)")
+        if not 1 <= self.cem_cost_pool <= self.patches_per_side:
+            raise ValueError(f"policy.cem_cost_pool={self.cem_cost_pool}: expected 1..{self.patches_per_side} "
+                             f"(patches per side)")
         if self.encoder_input_size % self.patch_size:
             raise ValueError(
                 f"policy.encoder_input_size={self.encoder_input_size} is not a multiple of "
@@ -146,8 +146,12 @@ class DeformWMConfig(PreTrainedConfig):
             raise ValueError("policy.action_low and policy.action_high differ in length")
 
     @property
+    def patches_per_side(self) -> int:
+        return self.encoder_input_size // self.patch_size
+
+    @property
     def n_patches(self) -> int:
-        return (self.encoder_input_size // self.patch_size) ** 2
+        return self.patches_per_side**2
 
     # Frames t-H+1 .. t+1 (the +1 is the target) and actions t-H+1 .. t, in frames.
     @property

@@ -52,8 +52,11 @@ class LearnedPatchEncoder(nn.Module):
         b, c, h, w = x.shape
         return x.reshape(b, c, h // p, p, w // p, p).permute(0, 2, 4, 1, 3, 5).reshape(b, -1, c * p * p)
 
+    def embed(self, patches: torch.Tensor) -> torch.Tensor:
+        return self.norm(self.proj(patches))
+
     def forward(self, images: torch.Tensor) -> torch.Tensor:
-        return self.norm(self.proj(self.patches(images)))
+        return self.embed(self.patches(images))
 
 
 # ---- DINOv2 ViT-S/14 with the official module names ------------------------------------

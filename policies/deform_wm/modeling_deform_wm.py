@@ -90,9 +90,8 @@ class DeformWMPolicy(PreTrainedPolicy):
             config.latent_dim, config.n_patches, config.n_history, len(config.action_low), config.width,
             config.depth, config.n_heads, config.mlp_dim, config.action_embed_hidden, config.dropout,
             config.predict_delta, 3 if config.gripper_frame_actions else 0)
-        side = config.encoder_input_size // config.patch_size
-        self.register_buffer("patch_xy", torch.from_numpy(cell_centres_world(config.camera_view_size, side)).float(),
-                             persistent=False)
+        centres = cell_centres_world(config.camera_view_size, config.patches_per_side)
+        self.register_buffer("patch_xy", torch.from_numpy(centres).float(), persistent=False)
         # Training-only linear patch decoder of the learned encoder (policy.recon_weight).
         self.patch_decoder = None
         if config.encoder == "learned" and config.recon_weight > 0:
@@ -203,7 +202,12 @@ class DeformWMPolicy(PreTrainedPolicy):
         action_pad = batch.get(f"{ACTION}_is_pad", torch.zeros(b, h, dtype=torch.bool, device=frames.device))
         actions = self.normalize_actions(batch[ACTION].float())
         with _autocast(frames.device, cfg.train_bf16):
-            z = self.encode_frames(frames.flatten(0, 1)).reshape(b, f1, cfg.n_patches, -1)
+            if self.patch_decoder is not None:  # the patches are also the reconstruction target
+                patches = self.encoder.patches(frames.flatten(0, 1))
+                z = self.encoder.embed(patches)
+            else:
+                z = self.encode_frames(frames.flatten(0, 1))
+            z = z.reshape(b, f1, cfg.n_patches, -1)
             valid_in = ~frame_pad[:, :h] & ~action_pad
             pred = self.predict_next(z[:, :h], actions, valid_in)
         valid = (valid_in & ~frame_pad[:, 1:]).float()  # (B, H): input, action and target real
@@ -216,42 +220,34 @@ class DeformWMPolicy(PreTrainedPolicy):
         real_tokens = z[~frame_pad].float()  # (M, N, D) unpadded frames
         std = embedding_std(real_tokens.detach())
         info = {"mse": mse.item(), "copy_mse": copy_mse.item(), "embed_std": std.mean().item(), "embed_std_min": std.min().item()}
-        loss, extra = mse, 0.0
+        extra = 0.0
         if cfg.encoder == "learned":
             var_loss, cov_loss = vicreg_terms(real_tokens.reshape(-1, real_tokens.shape[-1]), cfg.vc_std_target)
             extra = cfg.vc_var_weight * var_loss + cfg.vc_cov_weight * cov_loss
-            loss = mse + extra
             info |= {"vc_var": var_loss.item(), "vc_cov": cov_loss.item()}
             if self.patch_decoder is not None:
-                recon = self.patch_reconstruction_loss(frames.flatten(0, 1)[~frame_pad.flatten()],
-                                                       z.flatten(0, 1)[~frame_pad.flatten()])
+                target = patches[~frame_pad.flatten()].float()  # same rows, same order as real_tokens
+                recon = (self.patch_decoder(real_tokens) - target).pow(2).mean()
                 extra = extra + cfg.recon_weight * recon
-                loss = mse + extra
                 info["recon"] = recon.item()
         if reduction == "none":
             return per_sample + extra, info
-        return loss, info
+        return mse + extra, info
 
-    def latent_cost(self, z: Tensor, z_goal: Tensor) -> Tensor:
-        """Planning cost: MSE between patch latents (..., N, D) after averaging
-        ``cem_cost_pool`` x ``cem_cost_pool`` windows of the patch grid -> (...)."""
-        k = self.config.cem_cost_pool
+    def latent_cost(self, z: Tensor, z_goal: Tensor, pool: int | None = None) -> Tensor:
+        """Planning cost: MSE between patch latents (..., N, D) after averaging k x k windows
+        of the patch grid (k = ``pool``, default ``cem_cost_pool``) -> (...)."""
+        k = pool or self.config.cem_cost_pool
         z, z_goal = torch.broadcast_tensors(z.float(), z_goal.float())
         if k > 1:
-            lead, (n, d) = z.shape[:-2], z.shape[-2:]
-            side = int(round(n**0.5))
+            lead, d, side = z.shape[:-2], z.shape[-1], self.config.patches_per_side
 
-            def pool(x: Tensor) -> Tensor:
+            def pool_windows(x: Tensor) -> Tensor:
                 grid = x.reshape(-1, side, side, d).permute(0, 3, 1, 2)
                 return F.avg_pool2d(grid, k, ceil_mode=True).flatten(2).transpose(1, 2).reshape(*lead, -1, d)
 
-            z, z_goal = pool(z), pool(z_goal)
+            z, z_goal = pool_windows(z), pool_windows(z_goal)
         return (z - z_goal).pow(2).mean(dim=(-2, -1))
-
-    def patch_reconstruction_loss(self, images: Tensor, z: Tensor) -> Tensor:
-        """MSE of the linear decoder's patches (M, N, 3*p*p) to the encoder's own input patches."""
-        target = self.encoder.patches(images).float()
-        return (self.patch_decoder(z.float()) - target).pow(2).mean()
 
     # ---- rollouts --------------------------------------------------------------------
     def _rollout_normalized(self, z_hist: Tensor, a_hist: Tensor, actions: Tensor) -> Tensor:
