@@ -83,6 +83,14 @@ class DeformWMConfig(PreTrainedConfig):
     camera_view_size: float = RenderConfig.view_size  # m of floor across the image (the renderer's)
     predict_delta: bool = True  # dynamics predicts z_{t+1} - z_t (head zero-initialised: starts as "no change")
     train_bf16: bool = True  # bf16 autocast inside forward (AMX on CPU, ~2x); loss in fp32
+    # Multi-step loss (TD-MPC2's latent consistency): also roll the dynamics open loop from the
+    # first real frame of each window, feeding back its own predictions, and add the MSE of those
+    # predictions x this weight. Planning rolls out open loop, so this trains what CEM uses.
+    multistep_weight: float = 0.0
+    # Ensemble of independently initialised dynamics sharing the encoder; the planning cost adds
+    # cem_disagreement_weight x the members' variance of the predicted final latents (pooled like
+    # the cost), so CEM avoids grips the model does not know.
+    ensemble_size: int = 1
 
     # --- CEM planner -------------------------------------------------------------------
     horizon: int = 3  # grips planned per call (T)
@@ -98,6 +106,7 @@ class DeformWMConfig(PreTrainedConfig):
     # Per-patch distances of the learned encoder are dominated by surface texture; averaging
     # 2 x 2 patches keeps the silhouette (benchmarks/latent_cost_alignment.py measures this).
     cem_cost_pool: int = 2
+    cem_disagreement_weight: float = 0.0  # ensemble_size > 1 only
     plan_bf16: bool = True  # bf16 autocast for planning, rollouts and the frozen encoder
     plan_microbatch: int = 16  # rollouts per forward (goals x samples flattened); 16 measured best (benchmarks)
     warm_start: bool = True
@@ -142,6 +151,11 @@ class DeformWMConfig(PreTrainedConfig):
             raise ValueError(f"policy.n_history={self.n_history}, horizon={self.horizon}: expected >= 1")
         if not 1 <= self.n_action_steps <= self.horizon:
             raise ValueError(f"policy.n_action_steps={self.n_action_steps}: expected 1..horizon")
+        if self.ensemble_size < 1:
+            raise ValueError(f"policy.ensemble_size={self.ensemble_size}: expected >= 1")
+        if self.multistep_weight < 0 or self.cem_disagreement_weight < 0:
+            raise ValueError(f"policy.multistep_weight={self.multistep_weight}, policy.cem_disagreement_weight="
+                             f"{self.cem_disagreement_weight}: expected >= 0")
         if len(self.action_low) != len(self.action_high):
             raise ValueError("policy.action_low and policy.action_high differ in length")
 

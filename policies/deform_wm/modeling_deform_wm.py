@@ -86,16 +86,21 @@ class DeformWMPolicy(PreTrainedPolicy):
         self.encoder = build_encoder(config)
         if config.encoder == "dinov2" and not (config.encoder_random_init or type(self)._loading_checkpoint):
             load_dinov2_weights(self.encoder, config.encoder_weights)
-        self.dynamics = LatentDynamics(
-            config.latent_dim, config.n_patches, config.n_history, len(config.action_low), config.width,
-            config.depth, config.n_heads, config.mlp_dim, config.action_embed_hidden, config.dropout,
-            config.predict_delta, 3 if config.gripper_frame_actions else 0)
+        def make_dynamics() -> LatentDynamics:
+            return LatentDynamics(
+                config.latent_dim, config.n_patches, config.n_history, len(config.action_low), config.width,
+                config.depth, config.n_heads, config.mlp_dim, config.action_embed_hidden, config.dropout,
+                config.predict_delta, 3 if config.gripper_frame_actions else 0)
+
+        self.dynamics = make_dynamics()
         centres = cell_centres_world(config.camera_view_size, config.patches_per_side)
         self.register_buffer("patch_xy", torch.from_numpy(centres).float(), persistent=False)
         # Training-only linear patch decoder of the learned encoder (policy.recon_weight).
         self.patch_decoder = None
         if config.encoder == "learned" and config.recon_weight > 0:
             self.patch_decoder = nn.Linear(config.latent_dim, 3 * config.patch_size**2)
+        # Ensemble members 1..K-1 (member 0 is self.dynamics, so K = 1 checkpoints are unchanged).
+        self.extra_dynamics = nn.ModuleList(make_dynamics() for _ in range(config.ensemble_size - 1))
         low, high = torch.tensor(config.action_low), torch.tensor(config.action_high)
         if dataset_stats is not None and ACTION in dataset_stats:
             low = torch.as_tensor(np.asarray(dataset_stats[ACTION]["min"]), dtype=torch.float32).flatten()
@@ -147,10 +152,29 @@ class DeformWMPolicy(PreTrainedPolicy):
         depth = a[..., None, 2].expand_as(along)
         return torch.stack([along / scale, across / scale, depth], dim=-1)
 
-    def predict_next(self, z: Tensor, a: Tensor, frame_valid: Tensor | None = None) -> Tensor:
-        """The dynamics on latents (B, F, N, D) and normalised grips (B, F, 4)."""
+    @property
+    def members(self) -> list[LatentDynamics]:
+        return [self.dynamics, *self.extra_dynamics]
+
+    def predict_next(self, z: Tensor, a: Tensor, frame_valid: Tensor | None = None, member: int = 0) -> Tensor:
+        """Ensemble member ``member``'s dynamics on latents (B, F, N, D) and normalised grips (B, F, 4)."""
         feats = self.grip_features(a) if self.config.gripper_frame_actions else None
-        return self.dynamics(z, a, frame_valid, feats)
+        return self.members[member](z, a, frame_valid, feats)
+
+    def open_loop(self, z: Tensor, a: Tensor, valid: Tensor, member: int = 0) -> tuple[Tensor, Tensor]:
+        """Teacher-forced and open-loop predictions of a training window: z (B, h, N, D) input frames,
+        a (B, h, A), valid (B, h) real input frame and action. Open loop, every frame after the first
+        real one is replaced by the model's own prediction of it; frame-causal attention makes output
+        i depend on inputs <= i only, so pass i fixes position i and h passes give all of them."""
+        teacher = zs = None
+        for i in range(z.shape[1]):
+            pred = self.predict_next(z if zs is None else zs, a, valid, member)
+            teacher = pred if teacher is None else teacher
+            if i + 1 < z.shape[1]:
+                src = z if zs is None else zs
+                fed = torch.where(valid[:, i, None, None], pred[:, i], src[:, i + 1])
+                zs = torch.cat([src[:, : i + 1], fed[:, None], src[:, i + 2 :]], dim=1)
+        return teacher, pred
 
     @property
     def device(self) -> torch.device:
@@ -209,11 +233,23 @@ class DeformWMPolicy(PreTrainedPolicy):
                 z = self.encode_frames(frames.flatten(0, 1))
             z = z.reshape(b, f1, cfg.n_patches, -1)
             valid_in = ~frame_pad[:, :h] & ~action_pad
-            pred = self.predict_next(z[:, :h], actions, valid_in)
+            preds, open_preds = [], []
+            for m in range(cfg.ensemble_size):
+                if cfg.multistep_weight > 0:
+                    teacher, open_loop = self.open_loop(z[:, :h], actions, valid_in, m)
+                    open_preds.append(open_loop)
+                else:
+                    teacher = self.predict_next(z[:, :h], actions, valid_in, m)
+                preds.append(teacher)
         valid = (valid_in & ~frame_pad[:, 1:]).float()  # (B, H): input, action and target real
-        err = (pred.float() - z[:, 1:].float()).pow(2).mean(dim=(2, 3))
-        per_sample = (err * valid).sum(1) / valid.sum(1).clamp_min(1)
-        mse = (err * valid).sum() / valid.sum().clamp_min(1)
+
+        def masked_mse(pred: Tensor) -> tuple[Tensor, Tensor]:
+            err = (pred.float() - z[:, 1:].float()).pow(2).mean(dim=(2, 3))
+            return (err * valid).sum(1) / valid.sum(1).clamp_min(1), (err * valid).sum() / valid.sum().clamp_min(1)
+
+        per_member = [masked_mse(p) for p in preds]  # the ensemble's loss: the members' mean
+        per_sample = torch.stack([p for p, _ in per_member]).mean(0)
+        mse = torch.stack([m for _, m in per_member]).mean(0)
         # the "nothing changes" predictor z_{i+1} = z_i: a model that does not beat it learned no dynamics
         copy_err = (z[:, :h].float() - z[:, 1:].float()).detach().pow(2).mean(dim=(2, 3))
         copy_mse = (copy_err * valid).sum() / valid.sum().clamp_min(1)
@@ -221,6 +257,12 @@ class DeformWMPolicy(PreTrainedPolicy):
         std = embedding_std(real_tokens.detach())
         info = {"mse": mse.item(), "copy_mse": copy_mse.item(), "embed_std": std.mean().item(), "embed_std_min": std.min().item()}
         extra = 0.0
+        if open_preds:
+            per_open = [masked_mse(p) for p in open_preds]
+            open_mse = torch.stack([m for _, m in per_open]).mean(0)
+            mse = mse + cfg.multistep_weight * open_mse  # info["mse"] stays the teacher-forced one
+            per_sample = per_sample + cfg.multistep_weight * torch.stack([p for p, _ in per_open]).mean(0)
+            info["open_loop_mse"] = open_mse.item()
         if cfg.encoder == "learned":
             var_loss, cov_loss = vicreg_terms(real_tokens.reshape(-1, real_tokens.shape[-1]), cfg.vc_std_target)
             extra = cfg.vc_var_weight * var_loss + cfg.vc_cov_weight * cov_loss
@@ -249,8 +291,14 @@ class DeformWMPolicy(PreTrainedPolicy):
             z, z_goal = pool_windows(z), pool_windows(z_goal)
         return (z - z_goal).pow(2).mean(dim=(-2, -1))
 
+    def disagreement(self, z_members: Tensor) -> Tensor:
+        """Ensemble spread of predicted latents (K, ..., N, D) -> (...): the variance over members,
+        pooled like the cost and averaged over patches and dimensions (same units as latent_cost)."""
+        mean = z_members.mean(0)
+        return torch.stack([self.latent_cost(z, mean) for z in z_members]).mean(0)
+
     # ---- rollouts --------------------------------------------------------------------
-    def _rollout_normalized(self, z_hist: Tensor, a_hist: Tensor, actions: Tensor) -> Tensor:
+    def _rollout_normalized(self, z_hist: Tensor, a_hist: Tensor, actions: Tensor, member: int = 0) -> Tensor:
         """z_hist (B, h, N, D) real frames, a_hist (B, h-1, A) grips applied from the first
         h-1 of them, actions (B, T, A) normalised grips from the last frame on -> (B, T, N, D).
         Only real frames enter the transformer (padding would be invisible anyway)."""
@@ -258,7 +306,7 @@ class DeformWMPolicy(PreTrainedPolicy):
         zs, acts, preds = z_hist, a_hist, []
         for k in range(actions.shape[1]):
             acts = torch.cat([acts, actions[:, k : k + 1]], dim=1)
-            nxt = self.predict_next(zs[:, -n_hist:], acts[:, -n_hist:])[:, -1]
+            nxt = self.predict_next(zs[:, -n_hist:], acts[:, -n_hist:], member=member)[:, -1]
             preds.append(nxt)
             zs = torch.cat([zs, nxt[:, None]], dim=1)
         return torch.stack(preds, dim=1)
@@ -302,9 +350,13 @@ class DeformWMPolicy(PreTrainedPolicy):
             for lo in range(0, b * s, micro):  # goals x samples flattened into micro-batches
                 idx = torch.arange(lo, min(lo + micro, b * s), device=flat.device) // s
                 with _autocast(self.device, cfg.plan_bf16):
-                    pred = self._rollout_normalized(z_hist[idx], a_hist[idx], flat[lo : lo + micro]).float()
-                sq = self.latent_cost(pred, z_goal[idx, None])  # (m, T)
-                costs.append(sq[:, -1] if cfg.cem_cost == "final" else sq.sum(1))
+                    preds = torch.stack([self._rollout_normalized(z_hist[idx], a_hist[idx], flat[lo : lo + micro], m)
+                                         for m in range(cfg.ensemble_size)]).float()  # (K, m, T, N, D)
+                sq = self.latent_cost(preds, z_goal[idx, None]).mean(0)  # (m, T), the members' mean
+                cost = sq[:, -1] if cfg.cem_cost == "final" else sq.sum(1)
+                if cfg.ensemble_size > 1 and cfg.cem_disagreement_weight > 0:
+                    cost = cost + cfg.cem_disagreement_weight * self.disagreement(preds[:, :, -1])
+                costs.append(cost)
             return torch.cat(costs).reshape(b, s)
 
         gen = None
