@@ -186,6 +186,17 @@ class PlasticineSim:
         self.V.from_numpy(eye)
         self.park_fingers()
 
+    def snapshot(self) -> dict[str, np.ndarray]:
+        """Everything a grip's outcome depends on (particle state and the parked fingers), so that
+        restore(snapshot()) followed by the same grips reproduces the same particles bit for bit."""
+        return {"x": self.x.to_numpy(), "v": self.v.to_numpy(), "C": self.C.to_numpy(), "F": self.F.to_numpy(),
+                "V": self.V.to_numpy(), "fingers": self.gripper_state()}
+
+    def restore(self, snap: dict[str, np.ndarray]) -> None:
+        for key in ("x", "v", "C", "F", "V"):
+            getattr(self, key).from_numpy(snap[key])
+        self.set_fingers(snap["fingers"])
+
     def set_particles(self, world_xyz: np.ndarray) -> None:
         self.x.from_numpy((world_xyz + self.offset).astype(np.float32))
 

@@ -28,6 +28,35 @@ from eval.cards import default_mode
 
 FORMAT_VERSION = 1
 GOAL_SEED_BASE = 1_000_000
+IN_HORIZON_SEED_BASE = 3_000_000
+COLLECT_SEED_BASE = 500_000  # on-policy collection goals (deform-collect): never an evaluation seed
+
+
+@dataclass(frozen=True)
+class GoalSuite:
+    """A family of goals: `min_grips..max_grips` grips from the training distribution, seeds from `seed_base`.
+
+    - in_horizon: exactly `horizon` grips, so a plan of `horizon` grips can reach Chamfer 0 (the replay
+      baseline proves it): the ratio to no-op measures the world model and the search, nothing else.
+    - ood: the paper's goals, 4-6 grips, more than any training episode (3): shapes the data never held.
+    Seed ranges are disjoint: training episodes use 0..E-1, collection COLLECT_SEED_BASE+, ood
+    GOAL_SEED_BASE+, in_horizon IN_HORIZON_SEED_BASE+ (each at most 1,000,000 goals)."""
+
+    name: str
+    min_grips: int
+    max_grips: int
+    seed_base: int
+
+
+SUITE_NAMES = ("in_horizon", "ood")
+
+
+def goal_suite(name: str, horizon: int) -> GoalSuite:
+    if name == "ood":
+        return GoalSuite("ood", 4, 6, GOAL_SEED_BASE)
+    if name == "in_horizon":
+        return GoalSuite("in_horizon", horizon, horizon, IN_HORIZON_SEED_BASE)
+    raise ValueError(f"--goals.suite={name!r}: expected one of {SUITE_NAMES} or 'both'")
 # Fields that do not change the simulated outcome or the images: never a reason to refuse.
 IGNORED_SIM_FIELDS = {"arch", "num_threads"}
 

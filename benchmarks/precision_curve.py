@@ -1,0 +1,57 @@
+"""How precise must a plan be? Execute each goal's own grips with Gaussian noise of a fraction of
+each action's half-range (the search box of eval/oracle.py) and measure the Chamfer distance to
+the goal relative to no-op. It calibrates every planning target: a ratio to no-op of r needs grips
+about as precise as the noise level where this curve crosses r.
+
+    python benchmarks/precision_curve.py outputs/eval/goals_in_horizon --num 5 --levels 0 0.025 0.05 0.1 0.15 0.3
+
+Prints one row per level: mean CD (mean-L2, m), mean CD / mean no-op CD, over goals x draws.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+
+from deform_dataset.config import GripConfig, RenderConfig, SimConfig
+from deform_dataset.sim import PlasticineSim
+from eval.goals import GoalSet
+from eval.metrics import chamfer_both
+from eval.oracle import search_box
+from eval.rollout import clip_to_workspace, config_from_dict
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("goals")
+    ap.add_argument("--num", type=int, default=5)
+    ap.add_argument("--draws", type=int, default=1)
+    ap.add_argument("--levels", type=float, nargs="+", default=[0.0, 0.025, 0.05, 0.1, 0.15, 0.3])
+    ap.add_argument("--threads", type=int, default=1)
+    a = ap.parse_args()
+    gs = GoalSet.load(a.goals)
+    sim = PlasticineSim(config_from_dict(SimConfig, gs.sim | {"num_threads": a.threads}, "sim"),
+                        config_from_dict(GripConfig, gs.grip, "grip"), config_from_dict(RenderConfig, gs.render, "render"))
+    lo, hi = search_box(sim.grip_cfg)
+    half = (hi - lo) / 2
+    sim.reset()
+    start = sim.snapshot()
+    goals = gs.goals[: a.num]
+    noop = np.mean([chamfer_both(sim.particles(), g.particles)["chamfer_l2"] for g in goals])
+    print(f"{len(goals)} goals of {a.goals}, {a.draws} draw(s) per level; no-op mean CD {noop:.4f} m")
+    print("| noise (fraction of half-range) | mean CD (m) | / noop |\n|---|---|---|")
+    for level in a.levels:
+        cds = []
+        for g in goals:
+            for d in range(a.draws):
+                rng = np.random.default_rng(1000 * g.seed + d)
+                sim.restore(start)
+                for act in g.actions:
+                    sim.grip(clip_to_workspace(act + rng.normal(0, level, 4) * half, sim.grip_cfg))
+                cds.append(chamfer_both(sim.particles(), g.particles)["chamfer_l2"])
+        print(f"| {level:.3f} | {np.mean(cds):.4f} | {np.mean(cds) / noop:.3f} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()

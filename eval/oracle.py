@@ -1,0 +1,77 @@
+"""The physics oracle: CEM whose cost is the true simulator's Chamfer distance to the goal.
+
+It answers how close a plan gets with a perfect model and the same search (samples x iterations
+x horizon) as the world model: the upper bound that `model / oracle` is measured against. Every
+candidate is executed from a snapshot of the start state, exactly as an evaluation executes a
+plan (clipped to the workspace in float64, then `sim.grip`), and the simulator is deterministic,
+so the cost the oracle reports is the Chamfer distance its executed plan measures.
+
+It searches the box of the training distribution (x, y over the workspace, z over
+`sample_z_range`, r over `r_range`), the box the world model's CEM searches through the
+dataset's action min/max. Cost: samples x iterations x horizon simulated grips per goal.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from eval.metrics import chamfer_both
+from eval.rollout import clip_to_workspace
+from policies.deform_wm.planner import cem_plan
+
+
+@dataclass
+class OracleArgs:
+    enabled: bool = False  # --oracle.enabled=true: expensive (samples x iterations x horizon grips per goal)
+    samples: int = 16
+    iterations: int = 5
+    elites: int = 4
+    seed: int = 0
+
+    def validate(self) -> None:
+        for name in ("samples", "iterations", "elites"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"--oracle.{name}={getattr(self, name)}: expected >= 1")
+        if self.elites > self.samples:
+            raise ValueError(f"--oracle.elites={self.elites}: expected <= --oracle.samples={self.samples}")
+
+
+def search_box(grip_cfg) -> tuple[np.ndarray, np.ndarray]:
+    lo = np.array([grip_cfg.x_range[0], grip_cfg.y_range[0], grip_cfg.sample_z_range[0], grip_cfg.r_range[0]])
+    hi = np.array([grip_cfg.x_range[1], grip_cfg.y_range[1], grip_cfg.sample_z_range[1], grip_cfg.r_range[1]])
+    return lo, hi
+
+
+def oracle_plan(sim, start, goal_particles: np.ndarray, horizon: int, args: OracleArgs, progress=None) -> dict:
+    """CEM over `horizon` grips from the simulator snapshot `start` toward `goal_particles`.
+    Returns {"actions" (T, 4) float64, "cost" (chamfer_l2 of the executed best plan),
+    "cem_costs" (iterations,) best cost per iteration, "grips_simulated"}."""
+    args.validate()
+    lo, hi = search_box(sim.grip_cfg)
+    simulated = 0
+
+    def to_world(normalised: torch.Tensor) -> np.ndarray:
+        return lo + (normalised.double().numpy() + 1) / 2 * (hi - lo)
+
+    def cost_fn(candidates: torch.Tensor) -> torch.Tensor:  # (1, S, T, 4) -> (1, S)
+        nonlocal simulated
+        costs = []
+        for plan in candidates[0]:
+            sim.restore(start)
+            for a in to_world(plan):
+                sim.grip(clip_to_workspace(a, sim.grip_cfg), where="oracle candidate")
+            simulated += len(plan)
+            costs.append(chamfer_both(sim.particles(), goal_particles)["chamfer_l2"])
+        if progress is not None:
+            progress(len(costs))
+        return torch.tensor(costs, dtype=torch.float64)[None]
+
+    gen = torch.Generator().manual_seed(args.seed)
+    res = cem_plan(cost_fn, 1, horizon, 4, samples=args.samples, iterations=args.iterations, elites=args.elites,
+                   generator=gen)
+    sim.restore(start)
+    return {"actions": to_world(res.best_actions[0]), "cost": float(res.best_cost[0]),
+            "cem_costs": res.iteration_costs[0].numpy(), "grips_simulated": simulated}
