@@ -62,6 +62,7 @@ class PlanArgs:
     iterations: int | None = None
     elites: int | None = None
     cost_pool: int | None = None  # policy.cem_cost_pool override (patch window averaged before the cost)
+    disagreement_weight: float | None = None  # policy.cem_disagreement_weight override (ensembles)
     seed: int = 0
 
 
@@ -114,6 +115,8 @@ def load_policy(ckpt: Path, args: EvalConfig):
     if not 1 <= c.cem_cost_pool <= c.patches_per_side:
         raise ValueError(f"--plan.cost_pool={c.cem_cost_pool}: expected 1..{c.patches_per_side} "
                          f"(patches per side of {ckpt})")
+    if p.disagreement_weight is not None:
+        c.cem_disagreement_weight = p.disagreement_weight
     c.seed = p.seed
     torch.manual_seed(p.seed)
     return policy

@@ -1,0 +1,207 @@
+"""deform-collect: on-policy data (DAgger-style). Plan toward goals from collection seeds with a
+checkpoint, execute the plans in the simulator, and write a new dataset = the training dataset's
+episodes + the executed ones, as ordinary LeRobot episodes that deform-train reads unchanged.
+
+    deform-collect --policy.path=outputs/train/learned --dataset.root=outputs/datasets/plasticine_grips \
+        --output_root=outputs/datasets/plasticine_grips_r1 --goals.num=50
+
+It targets the measured failure (CEM picks grips whose consequences the model gets wrong): the
+model learns the consequences of the grips its planner likes. Goals come from COLLECT_SEED_BASE +
+k (`--goals.seed_base`), never an evaluation seed; the executed episode k is recorded exactly like
+an exported episode (the same simulate_episode and writer), seed = its goal's seed.
+
+The new dataset: the source's episodes first (copied by LeRobot's aggregate_datasets, videos not
+re-encoded), then the collected ones; splits train = the source's train + the collected episodes,
+val = the source's val (unchanged, so validation curves stay comparable); particles/ renumbered;
+meta/deform_sim.json keeps the source's settings and adds "collected" (checkpoint, goal seeds) and
+"interaction" (simulated grips used for training, and their minutes at grip.steps / episode.fps).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import draccus
+import numpy as np
+
+from deform_dataset.export import SIM_META, ExportConfig, episode_file, write_datasets
+from eval.goals import COLLECT_SEED_BASE, make_goal_set
+from eval.rollout import config_from_dict, read_dataset_sim_json
+
+
+@dataclass
+class CollectGoals:
+    num: int = 50
+    min_grips: int = 3  # 3..6: the in-horizon and the ood suites' grip counts
+    max_grips: int = 6
+    seed_base: int = COLLECT_SEED_BASE
+
+
+@dataclass
+class CollectPolicy:
+    path: str | None = None
+    device: str = "cpu"
+
+
+@dataclass
+class CollectDataset:
+    root: str | None = None  # the training dataset (grip-level) whose episodes come first
+    repo_id: str | None = None  # default: local/<output_root's name>
+
+
+@dataclass
+class CollectConfig:
+    output_root: str | None = None
+    policy: CollectPolicy = field(default_factory=CollectPolicy)
+    dataset: CollectDataset = field(default_factory=CollectDataset)
+    goals: CollectGoals = field(default_factory=CollectGoals)
+    plan_seed: int = 0
+    overwrite: bool = False
+
+    def validate(self) -> None:
+        for name, value in (("--output_root", self.output_root), ("--policy.path", self.policy.path),
+                            ("--dataset.root", self.dataset.root)):
+            if not value:
+                raise ValueError(f"{name} is required")
+        if self.goals.num < 1:
+            raise ValueError(f"--goals.num={self.goals.num}: expected >= 1")
+        if not 1 <= self.goals.min_grips <= self.goals.max_grips:
+            raise ValueError(f"--goals.min_grips={self.goals.min_grips}, --goals.max_grips={self.goals.max_grips}: "
+                             f"expected 1 <= min <= max")
+
+
+def parse_ranges(spec: str) -> list[int]:
+    out = []
+    for part in str(spec).split(","):
+        a, b = part.split(":")
+        out.extend(range(int(a), int(b)))
+    return out
+
+
+def format_ranges(indices: list[int]) -> str:
+    """[0, 1, 2, 5, 6] -> "0:3,5:7" (meta/info.json's split notation)."""
+    parts, start = [], None
+    for i, k in enumerate(indices):
+        if start is None:
+            start = k
+        if i + 1 == len(indices) or indices[i + 1] != k + 1:
+            parts.append(f"{start}:{k + 1}")
+            start = None
+    return ",".join(parts)
+
+
+def interaction(meta: dict, info: dict) -> dict:
+    """Simulated grips of the train split and their minutes of interaction (grip.steps / episode.fps s each)."""
+    export = meta["export"]
+    train = parse_ranges(info["splits"]["train"])
+    collected = meta.get("collected", {})
+    grips_per_episode = {**{i: export["grips"] for i in train}, **{int(k): v for k, v in collected.get("grips", {}).items()}}
+    grips = sum(grips_per_episode[i] for i in train)
+    seconds = export["grip"]["close_steps"] + export["grip"]["open_steps"]
+    return {"train_grips": grips, "minutes": round(grips * seconds / export["episode"]["fps"] / 60, 2)}
+
+
+def collect(cfg: CollectConfig) -> dict:
+    import torch
+    from lerobot.datasets.aggregate import aggregate_datasets
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+
+    from deform_dataset.episodes import simulate_episode
+    from deform_dataset.sim import PlasticineSim
+    from eval.evaluate import resolve_checkpoint
+    from policies.deform_wm.modeling_deform_wm import DeformWMPolicy
+
+    cfg.validate()
+    src, out = Path(cfg.dataset.root), Path(cfg.output_root)
+    if out.exists() and any(out.iterdir()) and not cfg.overwrite:
+        raise FileExistsError(f"--output_root={out} exists and is not empty; pass --overwrite=true to replace it")
+    sim_meta = read_dataset_sim_json(src)
+    if sim_meta is None:
+        raise FileNotFoundError(f"--dataset.root={src}: no {SIM_META} (not a deform-export dataset)")
+    meta = json.loads((src / SIM_META).read_text())
+    info = json.loads((src / "meta" / "info.json").read_text())
+    export_cfg = config_from_dict(ExportConfig, {k: v for k, v in meta["export"].items()}, f"{src / SIM_META}: export")
+    ckpt = resolve_checkpoint(cfg.policy.path)
+    policy = DeformWMPolicy.from_pretrained(ckpt).to(cfg.policy.device).eval()
+    policy.config.seed = cfg.plan_seed
+    torch.manual_seed(cfg.plan_seed)
+    horizon = policy.config.horizon
+
+    staging = out.with_name(f".{out.name}.staging")
+    if staging.exists():
+        shutil.rmtree(staging)
+    (staging / "episodes").mkdir(parents=True)
+    sim = PlasticineSim(export_cfg.sim, export_cfg.grip, export_cfg.render)
+    g = cfg.goals
+    goal_set = make_goal_set(sim, export_cfg.sim, export_cfg.grip, export_cfg.render, g.num, g.min_grips, g.max_grips,
+                             g.seed_base)
+    sim.reset()
+    from deform_dataset.render import downsample
+
+    start = downsample(sim.render(), export_cfg.render.out_size)
+    actions, _ = policy.plan(np.stack([start] * len(goal_set)), np.stack([x.image_224 for x in goal_set.goals]),
+                             horizon)
+    from tqdm import tqdm
+
+    for k, goal in enumerate(tqdm(goal_set.goals, desc="executing plans", unit="ep")):
+        ep = simulate_episode(sim, goal.seed, horizon, export_cfg.render, actions=actions[k].astype(np.float64),
+                              where=f"collected episode {k} (goal seed {goal.seed})")
+        np.savez(episode_file(staging / "episodes", k), **ep.arrays())
+
+    n_src = int(info["total_episodes"])
+    repo_id = cfg.dataset.repo_id or f"local/{out.name}"
+    part = ExportConfig(**{**{f: getattr(export_cfg, f) for f in ("sim", "grip", "render", "episode", "vcodec")},
+                           "root": staging / "collected", "repo_id": repo_id + "_collected", "episodes": g.num,
+                           "val_episodes": 0, "grips": horizon, "frames": False})
+    write_datasets(part, staging / "episodes", staging / "collected", None)
+    merged = staging / "merged"
+    src_meta = LeRobotDatasetMetadata(info.get("repo_id", "local/source"), root=src)
+    aggregate_datasets([src_meta.repo_id, part.repo_id], repo_id, roots=[src, staging / "collected"], aggr_root=merged)
+    (merged / "particles").mkdir()
+    for i in range(n_src):
+        shutil.copy2(episode_file(src / "particles", i), episode_file(merged / "particles", i))
+    for k in range(g.num):
+        shutil.copy2(episode_file(staging / "collected" / "particles", k), episode_file(merged / "particles", n_src + k))
+    new_splits = {"train": format_ranges(parse_ranges(info["splits"]["train"]) + list(range(n_src, n_src + g.num)))}
+    if "val" in info["splits"]:
+        new_splits["val"] = info["splits"]["val"]
+    info_path = merged / "meta" / "info.json"
+    new_info = json.loads(info_path.read_text()) | {"splits": new_splits}
+    info_path.write_text(json.dumps(new_info, indent=4))
+    earlier = meta.get("collected", {"rounds": [], "grips": {}})
+    meta["collected"] = {
+        "rounds": earlier["rounds"] + [{"checkpoint": str(ckpt), "goal_seeds": [x.seed for x in goal_set.goals],
+                                        "goal_grips": [len(x.actions) for x in goal_set.goals],
+                                        "episodes": f"{n_src}:{n_src + g.num}", "plan_seed": cfg.plan_seed}],
+        "grips": {**earlier["grips"], **{str(n_src + k): horizon for k in range(g.num)}}}
+    meta["splits"], meta["episodes"] = new_splits, n_src + g.num
+    meta["interaction"] = interaction(meta, new_info)
+    (merged / SIM_META).write_text(json.dumps(meta, indent=2))
+    if out.exists():
+        shutil.rmtree(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    os.replace(merged, out)
+    shutil.rmtree(staging)
+    return {"root": str(out), "episodes": n_src + g.num, "collected": g.num, **meta["interaction"]}
+
+
+def main() -> None:
+    cfg = draccus.parse(config_class=CollectConfig, args=sys.argv[1:])
+    t0 = time.time()
+    try:
+        summary = collect(cfg)
+    except (ValueError, FileExistsError, FileNotFoundError) as e:
+        raise SystemExit(f"deform-collect: error: {e}") from None
+    print(f"collected {summary['collected']} on-policy episodes in {time.time() - t0:.0f} s: {summary['root']} "
+          f"({summary['episodes']} episodes; train split: {summary['train_grips']} grips = "
+          f"{summary['minutes']} min of interaction)")
+
+
+if __name__ == "__main__":
+    main()

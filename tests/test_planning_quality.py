@@ -1,0 +1,165 @@
+"""Planning-quality levers of the world model: the multi-step (open-loop) loss against a
+hand-computed case, and the ensemble's disagreement cost."""
+
+import pytest
+import torch
+
+from tests.wm_fixtures import tiny_config, tiny_real_export  # noqa: F401  (fixture)
+
+from policies.deform_wm.modeling_deform_wm import DeformWMPolicy
+
+torch.set_num_threads(2)
+
+
+def _batch(policy, b=2, pad_first=None, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    h = policy.config.n_history
+    frames = torch.rand(b, h + 1, 3, 224, 224, generator=g)
+    actions = torch.rand(b, h, 4, generator=g) * (policy.action_high - policy.action_low) + policy.action_low
+    batch = {policy.config.image_key: frames, "action": actions}
+    if pad_first is not None:
+        pad = torch.zeros(b, h + 1, dtype=torch.bool)
+        pad[pad_first, 0] = True
+        batch[f"{policy.config.image_key}_is_pad"] = pad
+    return batch
+
+
+@pytest.mark.parametrize("pad_first", [None, 0])
+def test_multistep_loss_matches_a_hand_rolled_open_loop(pad_first):
+    torch.manual_seed(0)
+    policy = DeformWMPolicy(tiny_config(multistep_weight=0.5, train_bf16=False, recon_weight=0.0,
+                                        predict_delta=False)).eval()
+    batch = _batch(policy, pad_first=pad_first)
+    loss, info = policy.forward(batch)
+
+    frames, a = batch[policy.config.image_key], policy.normalize_actions(batch["action"])
+    with torch.no_grad():
+        z = policy.encoder(frames.flatten(0, 1)).reshape(2, 4, policy.config.n_patches, -1)
+        junk = torch.randn_like(z[:, :3]) * 10  # frames after position i must not change output i
+        errs, tf_errs = [], []
+        for s in range(2):
+            start = 1 if (pad_first == s) else 0
+            zs = junk[s : s + 1].clone()
+            zs[:, start] = z[s, start]
+            valid = torch.ones(1, 3, dtype=torch.bool)
+            valid[:, :start] = False
+            for i in range(start, 3):
+                pred = policy.predict_next(zs, a[s : s + 1], valid)[:, i]
+                errs.append((pred - z[s, i + 1]).pow(2).mean())
+                if i + 1 < 3:
+                    zs[:, i + 1] = pred
+                tf_in = junk[s : s + 1].clone()
+                tf_in[:, : i + 1] = z[s : s + 1, : i + 1]
+                tf_errs.append((policy.predict_next(tf_in, a[s : s + 1], valid)[:, i] - z[s, i + 1]).pow(2).mean())
+    open_mse, tf_mse = torch.stack(errs).mean().item(), torch.stack(tf_errs).mean().item()
+    assert info["open_loop_mse"] == pytest.approx(open_mse, rel=1e-4)
+    assert info["mse"] == pytest.approx(tf_mse, rel=1e-4)
+    assert loss.item() == pytest.approx(tf_mse + 0.5 * open_mse, rel=1e-4)
+    assert open_mse != pytest.approx(tf_mse, rel=1e-3)  # the open loop really fed back predictions
+
+
+def test_multistep_loss_trains_and_is_off_by_default():
+    torch.manual_seed(0)
+    policy = DeformWMPolicy(tiny_config(multistep_weight=1.0))
+    loss, info = policy.forward(_batch(policy))
+    loss.backward()
+    assert "open_loop_mse" in info
+    assert all(p.grad is not None for p in policy.dynamics.blocks.parameters())
+    _, info0 = DeformWMPolicy(tiny_config()).forward(_batch(policy))
+    assert "open_loop_mse" not in info0
+
+
+def test_ensemble_members_differ_and_disagreement_is_their_variance():
+    torch.manual_seed(0)
+    policy = DeformWMPolicy(tiny_config(ensemble_size=3, predict_delta=False, cem_cost_pool=1)).eval()
+    assert len(policy.members) == 3
+    z = torch.randn(2, 1, policy.config.n_patches, policy.config.latent_dim)
+    a = torch.zeros(2, 1, 4)
+    preds = torch.stack([policy.predict_next(z, a, member=m)[:, -1] for m in range(3)])
+    assert not torch.allclose(preds[0], preds[1])
+    expected = preds.var(dim=0, unbiased=False).mean(dim=(-2, -1))
+    torch.testing.assert_close(policy.disagreement(preds), expected)
+
+
+def test_disagreement_penalty_steers_the_plan_away_from_where_members_differ():
+    """With the penalty the chosen plan's members agree more than without it (same seed and goals)."""
+    torch.manual_seed(0)
+    cfg = dict(ensemble_size=3, predict_delta=False, cem_samples=16, cem_iterations=4, cem_elites=4, seed=0)
+    policy = DeformWMPolicy(tiny_config(**cfg)).eval()
+    imgs = (torch.rand(3, 3, 224, 224) * 255).to(torch.uint8)
+    goals = (torch.rand(3, 3, 224, 224) * 255).to(torch.uint8)
+
+    def spread(weight):
+        policy.config.cem_disagreement_weight = weight
+        actions, _ = policy.plan(imgs, goals)
+        z0 = policy.encode(imgs)
+        a = policy.normalize_actions(torch.as_tensor(actions))
+        with torch.no_grad():
+            preds = torch.stack([policy._rollout_normalized(z0[:, None], a[:, :0], a, m)[:, -1] for m in range(3)])
+        return policy.disagreement(preds).mean().item()
+
+    assert spread(100.0) < spread(0.0)
+
+
+def test_oracle_lands_far_closer_than_noop_and_reports_the_executed_cost():
+    import numpy as np
+
+    from deform_dataset.config import SimConfig
+    from deform_dataset.sim import PlasticineSim
+    from eval.goals import goal_suite, make_goal_set
+    from eval.metrics import chamfer_both
+    from eval.oracle import OracleArgs, oracle_plan
+    from eval.rollout import clip_to_workspace
+
+    sim_cfg = SimConfig(n_particles=800, grid_size=32, num_threads=1)
+    sim = PlasticineSim(sim_cfg)
+    suite = goal_suite("in_horizon", horizon=1)
+    goals = make_goal_set(sim, sim_cfg, sim.grip_cfg, sim.renderer.cfg, 1, suite.min_grips, suite.max_grips,
+                          suite.seed_base)
+    goal = goals.goals[0].particles
+    sim.reset()
+    start = sim.snapshot()
+    noop = chamfer_both(sim.particles(), goal)["chamfer_l2"]
+    out = oracle_plan(sim, start, goal, 1, OracleArgs(samples=8, iterations=3, elites=2))
+    assert out["grips_simulated"] == 8 * 3
+    assert out["cost"] < 0.5 * noop
+    sim.restore(start)
+    for a in out["actions"]:
+        sim.grip(clip_to_workspace(a, sim.grip_cfg))
+    assert chamfer_both(sim.particles(), goal)["chamfer_l2"] == pytest.approx(out["cost"], rel=1e-6)
+    assert np.all(np.diff(out["cem_costs"]) <= 1e-12)  # the best cost never gets worse
+
+
+def test_collect_appends_executed_plans_as_lerobot_episodes_training_reads(tiny_real_export, tmp_path):
+    import json
+
+    import numpy as np
+    from lerobot.datasets import LeRobotDataset, LeRobotDatasetMetadata
+
+    from eval.collect import CollectConfig, CollectDataset, CollectGoals, CollectPolicy, collect
+
+    root, repo_id = tiny_real_export
+    meta = LeRobotDatasetMetadata(repo_id, root=root)
+    torch.manual_seed(0)
+    policy = DeformWMPolicy(tiny_config(cem_iterations=2), dataset_stats=meta.stats)
+    ckpt = tmp_path / "ckpt"
+    policy.save_pretrained(ckpt)
+    out = tmp_path / "r1"
+    summary = collect(CollectConfig(output_root=str(out), policy=CollectPolicy(path=str(ckpt)),
+                                    dataset=CollectDataset(root=str(root)), goals=CollectGoals(num=2, min_grips=2, max_grips=3)))
+    info = json.loads((out / "meta" / "info.json").read_text())
+    assert info["total_episodes"] == 6 and info["splits"] == {"train": "0:3,4:6", "val": "3:4"}
+    sim_meta = json.loads((out / "meta" / "deform_sim.json").read_text())
+    assert sim_meta["interaction"]["train_grips"] == 3 * 2 + 2 * 2
+    assert all(s >= 500_000 for s in sim_meta["collected"]["rounds"][0]["goal_seeds"])
+    ds = LeRobotDataset("local/r1", root=out, delta_timestamps={"observation.images.top": [-1, 0, 1], "action": [-1, 0]})
+    assert len(ds) == 6 * 3
+    src = LeRobotDataset(repo_id, root=root)
+    first = ds.hf_dataset.select(range(len(src)))  # the source's frames come first, unchanged
+    np.testing.assert_array_equal(np.stack(first["action"]), np.stack(src.hf_dataset["action"]))
+    with np.load(out / "particles" / "episode_000004.npz") as z:
+        assert z["positions"].shape == (3, 1000, 3)
+        np.testing.assert_allclose(z["actions"], np.stack(ds.hf_dataset.select(range(12, 14))["action"]))
+    batch = torch.utils.data.default_collate([ds[i] for i in range(12, 15)])  # collected frames train
+    loss, _ = policy.forward(batch)
+    assert torch.isfinite(loss)
