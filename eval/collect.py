@@ -31,12 +31,13 @@ import draccus
 import numpy as np
 
 from deform_dataset.export import SIM_META, ExportConfig, episode_file, write_datasets
-from eval.goals import COLLECT_SEED_BASE, make_goal_set
+from eval.goals import COLLECT_SEED_BASE, GOAL_SEED_BASE, GoalSet, make_goal_set
 from eval.rollout import config_from_dict, read_dataset_sim_json
 
 
 @dataclass
 class CollectGoals:
+    path: str | None = None  # reuse a saved goal set (e.g. the same goals for every training seed)
     num: int = 50
     min_grips: int = 3  # 3..6: the in-horizon and the ood suites' grip counts
     max_grips: int = 6
@@ -109,8 +110,6 @@ def interaction(meta: dict, info: dict) -> dict:
 
 def collect(cfg: CollectConfig) -> dict:
     import torch
-    from lerobot.datasets.aggregate import aggregate_datasets
-    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 
     from deform_dataset.episodes import simulate_episode
     from deform_dataset.sim import PlasticineSim
@@ -139,8 +138,16 @@ def collect(cfg: CollectConfig) -> dict:
     (staging / "episodes").mkdir(parents=True)
     sim = PlasticineSim(export_cfg.sim, export_cfg.grip, export_cfg.render)
     g = cfg.goals
-    goal_set = make_goal_set(sim, export_cfg.sim, export_cfg.grip, export_cfg.render, g.num, g.min_grips, g.max_grips,
-                             g.seed_base)
+    if g.path:
+        goal_set = GoalSet.load(g.path)
+        goal_set.check_compatible(export_cfg.sim, export_cfg.grip, export_cfg.render, g.path)
+        if min(x.seed for x in goal_set.goals) < COLLECT_SEED_BASE or max(x.seed for x in goal_set.goals) >= GOAL_SEED_BASE:
+            raise ValueError(f"--goals.path={g.path}: seeds {[x.seed for x in goal_set.goals]} are outside the collection "
+                             f"range [{COLLECT_SEED_BASE}, {GOAL_SEED_BASE}): evaluation goals must never train the model")
+        g.num = len(goal_set)
+    else:
+        goal_set = make_goal_set(sim, export_cfg.sim, export_cfg.grip, export_cfg.render, g.num, g.min_grips,
+                                 g.max_grips, g.seed_base)
     sim.reset()
     from deform_dataset.render import downsample
 
@@ -154,41 +161,57 @@ def collect(cfg: CollectConfig) -> dict:
                               where=f"collected episode {k} (goal seed {goal.seed})")
         np.savez(episode_file(staging / "episodes", k), **ep.arrays())
 
-    n_src = int(info["total_episodes"])
-    repo_id = cfg.dataset.repo_id or f"local/{out.name}"
     part = ExportConfig(**{**{f: getattr(export_cfg, f) for f in ("sim", "grip", "render", "episode", "vcodec")},
-                           "root": staging / "collected", "repo_id": repo_id + "_collected", "episodes": g.num,
+                           "root": staging / "collected", "repo_id": f"local/{out.name}_collected", "episodes": g.num,
                            "val_episodes": 0, "grips": horizon, "frames": False})
     write_datasets(part, staging / "episodes", staging / "collected", None)
-    merged = staging / "merged"
-    src_meta = LeRobotDatasetMetadata(info.get("repo_id", "local/source"), root=src)
-    aggregate_datasets([src_meta.repo_id, part.repo_id], repo_id, roots=[src, staging / "collected"], aggr_root=merged)
-    (merged / "particles").mkdir()
+    provenance = {"checkpoint": str(ckpt), "goal_seeds": [x.seed for x in goal_set.goals],
+                  "goal_grips": [len(x.actions) for x in goal_set.goals], "plan_seed": cfg.plan_seed}
+    summary = append_episodes(src, staging / "collected", out, provenance, cfg.dataset.repo_id)
+    shutil.rmtree(staging)
+    return summary
+
+
+def append_episodes(src: Path, extra: Path, out: Path, provenance: dict, repo_id: str | None = None) -> dict:
+    """out = src's episodes, then extra's (all in the train split), with LeRobot's aggregate_datasets;
+    the particle sidecar is renumbered and meta/deform_sim.json records the round and the interaction."""
+    from lerobot.datasets.aggregate import aggregate_datasets
+
+    src, extra, out = Path(src), Path(extra), Path(out)
+    meta, info = json.loads((src / SIM_META).read_text()), json.loads((src / "meta" / "info.json").read_text())
+    extra_meta = json.loads((extra / SIM_META).read_text())
+    for key in ("sim", "grip", "render", "episode"):
+        if extra_meta["export"][key] != meta["export"][key]:
+            raise ValueError(f"{extra / SIM_META}: {key} settings differ from {src / SIM_META}; cannot append")
+    n_src, n_extra = int(info["total_episodes"]), int(extra_meta["episodes"])
+    staging = out.with_name(f".{out.name}.merging")
+    if staging.exists():
+        shutil.rmtree(staging)
+    aggregate_datasets(["local/source", "local/extra"], repo_id or f"local/{out.name}", roots=[src, extra],
+                       aggr_root=staging)
+    (staging / "particles").mkdir()
     for i in range(n_src):
-        shutil.copy2(episode_file(src / "particles", i), episode_file(merged / "particles", i))
-    for k in range(g.num):
-        shutil.copy2(episode_file(staging / "collected" / "particles", k), episode_file(merged / "particles", n_src + k))
-    new_splits = {"train": format_ranges(parse_ranges(info["splits"]["train"]) + list(range(n_src, n_src + g.num)))}
+        shutil.copy2(episode_file(src / "particles", i), episode_file(staging / "particles", i))
+    for k in range(n_extra):
+        shutil.copy2(episode_file(extra / "particles", k), episode_file(staging / "particles", n_src + k))
+    splits = {"train": format_ranges(parse_ranges(info["splits"]["train"]) + list(range(n_src, n_src + n_extra)))}
     if "val" in info["splits"]:
-        new_splits["val"] = info["splits"]["val"]
-    info_path = merged / "meta" / "info.json"
-    new_info = json.loads(info_path.read_text()) | {"splits": new_splits}
+        splits["val"] = info["splits"]["val"]
+    info_path = staging / "meta" / "info.json"
+    new_info = json.loads(info_path.read_text()) | {"splits": splits}
     info_path.write_text(json.dumps(new_info, indent=4))
     earlier = meta.get("collected", {"rounds": [], "grips": {}})
     meta["collected"] = {
-        "rounds": earlier["rounds"] + [{"checkpoint": str(ckpt), "goal_seeds": [x.seed for x in goal_set.goals],
-                                        "goal_grips": [len(x.actions) for x in goal_set.goals],
-                                        "episodes": f"{n_src}:{n_src + g.num}", "plan_seed": cfg.plan_seed}],
-        "grips": {**earlier["grips"], **{str(n_src + k): horizon for k in range(g.num)}}}
-    meta["splits"], meta["episodes"] = new_splits, n_src + g.num
+        "rounds": earlier["rounds"] + [provenance | {"episodes": f"{n_src}:{n_src + n_extra}"}],
+        "grips": {**earlier["grips"], **{str(n_src + k): extra_meta["export"]["grips"] for k in range(n_extra)}}}
+    meta["splits"], meta["episodes"] = splits, n_src + n_extra
     meta["interaction"] = interaction(meta, new_info)
-    (merged / SIM_META).write_text(json.dumps(meta, indent=2))
+    (staging / SIM_META).write_text(json.dumps(meta, indent=2))
     if out.exists():
         shutil.rmtree(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    os.replace(merged, out)
-    shutil.rmtree(staging)
-    return {"root": str(out), "episodes": n_src + g.num, "collected": g.num, **meta["interaction"]}
+    os.replace(staging, out)
+    return {"root": str(out), "episodes": n_src + n_extra, "collected": n_extra, **meta["interaction"]}
 
 
 def main() -> None:
