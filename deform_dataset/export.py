@@ -178,7 +178,9 @@ def write_datasets(cfg: ExportConfig, cache: Path, grip_root: Path, frames_root:
         info = json.loads(info_path.read_text())
         info["splits"] = splits(cfg)
         info_path.write_text(json.dumps(info, indent=4))
-    sim_meta = {"export": cfg.fingerprint(), "episodes": cfg.episodes, "splits": splits(cfg),
+    from deform_dataset.render import camera_geometry
+
+    sim_meta = {"export": cfg.fingerprint(), "camera": camera_geometry(cfg.render), "episodes": cfg.episodes, "splits": splits(cfg),
                 "dt": cfg.sim.resolved_dt, "dt_limit": cfg.sim.dt_limit}
     (grip_root / SIM_META).write_text(json.dumps(sim_meta, indent=2))
     return {"grip_frames": cfg.episodes * (cfg.grips + 1), "control_frames": n_frames}

@@ -19,12 +19,11 @@ FINGER_RGB = (0.22, 0.24, 0.30)
 LIGHT = (-0.35, 0.45, 0.82)  # unit vector, from the upper left
 
 
-def cell_centres_world(view_size: float, cells: int) -> np.ndarray:
-    """World (x, y) in m of the centres of a cells x cells grid over the image, raster order
-    (rows from +y down, columns along +x): where a patch of an encoder sees the floor."""
-    centres = (np.arange(cells) + 0.5) * view_size / cells - view_size / 2
-    xs, ys = np.meshgrid(centres, -centres)  # row i is at y = -centres[i]
-    return np.stack([xs.ravel(), ys.ravel()], axis=1)
+def camera_geometry(cfg: RenderConfig) -> dict:
+    """The images' camera as meta/deform_sim.json states it for consumers (the policy): the view
+    and the frame this renderer draws in (see the module docstring)."""
+    return {"view_size": cfg.view_size, "image_size": cfg.out_size, "centre_xy": [0.0, 0.0],
+            "right": "+x", "down": "-y"}
 
 
 def downsample(image: np.ndarray, size: int) -> np.ndarray:

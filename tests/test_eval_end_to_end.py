@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import rerun_cli
-from tests.test_eval_helpers import TINY_SIM_FLAGS, make_tiny_checkpoint, shared_goal_set
+from tests.eval_fixtures import TINY_SIM_FLAGS, make_tiny_checkpoint, shared_goal_set
 
 from eval.evaluate import run_cli as main
 

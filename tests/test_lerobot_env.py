@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tests.test_eval_helpers import make_tiny_checkpoint, shared_goal_set
+from tests.eval_fixtures import make_tiny_checkpoint, shared_goal_set
 
 
 @pytest.fixture(scope="module")

@@ -7,11 +7,10 @@ import numpy as np
 import pytest
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from wm_fixtures import tiny_config  # noqa: E402
+from tests.wm_fixtures import tiny_config
 
-from policies.deform_wm.modeling_deform_wm import DeformWMPolicy  # noqa: E402
-from policies.deform_wm.planner import cem_plan  # noqa: E402
+from policies.deform_wm.modeling_deform_wm import DeformWMPolicy
+from policies.deform_wm.planner import cem_plan
 
 torch.set_num_threads(2)
 

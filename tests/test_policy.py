@@ -6,15 +6,14 @@ from pathlib import Path
 import pytest
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from wm_fixtures import tiny_config  # noqa: E402
+from tests.wm_fixtures import tiny_config
 
-from lerobot.configs.policies import PreTrainedConfig  # noqa: E402
-from lerobot.policies.factory import get_policy_class, make_pre_post_processors  # noqa: E402
+from lerobot.configs.policies import PreTrainedConfig
+from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 
-from policies.deform_wm.configuration_deform_wm import DeformWMConfig  # noqa: E402
-from policies.deform_wm.encoders import DinoV2Encoder  # noqa: E402
-from policies.deform_wm.modeling_deform_wm import DeformWMPolicy, embedding_std, vicreg_terms  # noqa: E402
+from policies.deform_wm.configuration_deform_wm import DeformWMConfig
+from policies.deform_wm.encoders import DinoV2Encoder
+from policies.deform_wm.modeling_deform_wm import DeformWMPolicy, embedding_std, vicreg_terms
 
 torch.set_num_threads(2)
 

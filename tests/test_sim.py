@@ -165,9 +165,12 @@ def test_render_shows_plasticine_fingers_and_floor(sim):
 
 
 def test_cell_centres_world_match_the_rendered_image(sim):
-    """The policy's gripper-frame features place patches with cell_centres_world: a finger seen
-    at a cell of the image must be where that function says the cell is."""
-    from deform_dataset.render import cell_centres_world
+    """The policy's gripper-frame features place patches with cell_centres_world, from the camera
+    block the export writes: a finger seen at a cell of the image must be where that says it is."""
+    from deform_dataset.render import camera_geometry
+    from policies.deform_wm.simulator_meta import cell_centres_world, check_camera
+
+    check_camera(camera_geometry(sim.renderer.cfg), "the renderer")  # the frame the policy assumes
 
     sim.reset()
     sim.set_fingers((0.05, 0.03, 0.02, math.pi / 2, 0.3))  # fingers at (0.05, 0.18), (0.05, -0.12): no mirror fits

@@ -9,10 +9,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from wm_fixtures import IMAGE_KEY, TINY_FLAGS, tiny_config, tiny_grip_dataset, tiny_real_export  # noqa: E402,F401
+from tests.wm_fixtures import IMAGE_KEY, TINY_FLAGS, tiny_config, tiny_grip_dataset, tiny_real_export  # noqa: F401
 
-from policies.deform_wm.modeling_deform_wm import DeformWMPolicy  # noqa: E402
+from policies.deform_wm.modeling_deform_wm import DeformWMPolicy
 
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent

@@ -9,6 +9,7 @@ current frame and the action.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -27,6 +28,7 @@ FEATURES = {
     "action": {"dtype": "float32", "shape": (4,), "names": ["x", "y", "z", "r"]},
 }
 LOW = np.array([-0.06, -0.06, 0.0, -math.pi / 2], dtype=np.float32)
+TINY_SIM = dict(n_particles=1000, grid_size=32)  # the tiny simulator of every test that runs one
 HIGH = np.array([0.06, 0.06, 0.12, math.pi / 2], dtype=np.float32)
 
 
@@ -60,7 +62,19 @@ def write_synthetic_grip_dataset(root: Path, repo_id: str = REPO_ID, episodes: i
     info = json.loads(info_path.read_text())
     info["splits"] = {"train": f"0:{episodes - val_episodes}", "val": f"{episodes - val_episodes}:{episodes}"}
     info_path.write_text(json.dumps(info, indent=4))
+    (root / "meta" / "deform_sim.json").write_text(json.dumps(tiny_simulator_meta()))
     return root
+
+
+def tiny_simulator_meta(image_size: int = 224) -> dict:
+    """meta/deform_sim.json as deform-export writes it, for a 1000-particle, 32^3 simulator."""
+    from deform_dataset.config import GripConfig, RenderConfig, SimConfig
+    from deform_dataset.render import camera_geometry
+
+    render = RenderConfig(out_size=image_size)
+    export = {"sim": dataclasses.asdict(SimConfig(**TINY_SIM)),
+              "grip": dataclasses.asdict(GripConfig()), "render": dataclasses.asdict(render)}
+    return json.loads(json.dumps({"export": export, "camera": camera_geometry(render)}))
 
 
 @pytest.fixture(scope="session")
@@ -70,7 +84,7 @@ def tiny_grip_dataset(tmp_path_factory) -> tuple[Path, str]:
     return root, REPO_ID
 
 
-TINY = dict(device="cpu", encoder_input_size=56, latent_dim=32, width=32, depth=2, n_heads=2, mlp_dim=64,
+TINY = dict(device="cpu", camera_view_size=0.5, encoder_input_size=56, latent_dim=32, width=32, depth=2, n_heads=2, mlp_dim=64,
             action_embed_hidden=16, cem_samples=8, cem_iterations=3, cem_elites=2, horizon=2)
 
 TINY_FLAGS = ["--policy.encoder_input_size=56", "--policy.latent_dim=32", "--policy.width=32",
@@ -99,5 +113,5 @@ def tiny_real_export(tmp_path_factory) -> tuple[Path, str]:
         pytest.skip(f"deform_dataset.export not importable: {e}")
     root = tmp_path_factory.mktemp("wm_real") / "grips"
     export(ExportConfig(root=root, repo_id="local/wm_real", episodes=4, val_episodes=1, grips=2, workers=1,
-                        frames=False, sim=SimConfig(n_particles=1000, grid_size=32)))
+                        frames=False, sim=SimConfig(**TINY_SIM)))
     return root, "local/wm_real"

@@ -18,7 +18,6 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from deform_dataset.config import RenderConfig
 from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamWConfig
 from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
@@ -80,7 +79,9 @@ class DeformWMConfig(PreTrainedConfig):
     # and the grip depth): the grip acts locally, and 150 transitions are too few for the ViT to
     # learn from a global 4-d action which patches it touches. Needs the camera's field of view.
     gripper_frame_actions: bool = True
-    camera_view_size: float = RenderConfig.view_size  # m of floor across the image (the renderer's)
+    # m of floor across the image. None: read from the dataset's meta/deform_sim.json when the
+    # policy is built for training (simulator_meta.py); config.json then carries it.
+    camera_view_size: float | None = None
     predict_delta: bool = True  # dynamics predicts z_{t+1} - z_t (head zero-initialised: starts as "no change")
     train_bf16: bool = True  # bf16 autocast inside forward (AMX on CPU, ~2x); loss in fp32
 
@@ -144,6 +145,8 @@ class DeformWMConfig(PreTrainedConfig):
             raise ValueError(f"policy.n_action_steps={self.n_action_steps}: expected 1..horizon")
         if len(self.action_low) != len(self.action_high):
             raise ValueError("policy.action_low and policy.action_high differ in length")
+        if self.camera_view_size is not None and not self.camera_view_size > 0:
+            raise ValueError(f"policy.camera_view_size={self.camera_view_size}: expected > 0 m")
 
     @property
     def patches_per_side(self) -> int:

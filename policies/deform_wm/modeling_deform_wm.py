@@ -35,6 +35,7 @@ import hashlib
 import time
 from collections import OrderedDict, deque
 from contextlib import nullcontext
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -44,12 +45,12 @@ from torch import Tensor, nn
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION
 
-from deform_dataset.render import cell_centres_world
-
 from .configuration_deform_wm import DeformWMConfig
 from .dynamics import LatentDynamics
 from .encoders import build_encoder, load_dinov2_weights
 from .planner import cem_plan
+from .simulator_meta import (CHECKPOINT_SIM_FILE, DATASET_SIM_FILE, cell_centres_world, check_camera,
+                             read_simulator_meta, write_simulator_meta)
 
 
 def _autocast(device: torch.device, enabled: bool):
@@ -78,11 +79,16 @@ class DeformWMPolicy(PreTrainedPolicy):
     name = "deform_wm"
     _loading_checkpoint = False  # from_pretrained: the checkpoint carries the encoder weights
 
-    def __init__(self, config: DeformWMConfig, dataset_stats: dict | None = None, **kwargs):
+    def __init__(self, config: DeformWMConfig, dataset_stats: dict | None = None, dataset_meta=None, **kwargs):
         super().__init__(config)
         if config.input_features:
             config.validate_features()
         self.config = config
+        # The training data's simulator settings; saved beside the weights (deform_sim.json).
+        self.simulator_meta = self._adopt_dataset_geometry(config, dataset_meta) if dataset_meta is not None else None
+        if config.gripper_frame_actions and config.camera_view_size is None:
+            raise ValueError("policy.camera_view_size is not set: build the policy from a deform-export dataset "
+                             f"(its {DATASET_SIM_FILE} has the camera geometry) or pass --policy.camera_view_size=M")
         self.encoder = build_encoder(config)
         if config.encoder == "dinov2" and not (config.encoder_random_init or type(self)._loading_checkpoint):
             load_dinov2_weights(self.encoder, config.encoder_weights)
@@ -90,7 +96,7 @@ class DeformWMPolicy(PreTrainedPolicy):
             config.latent_dim, config.n_patches, config.n_history, len(config.action_low), config.width,
             config.depth, config.n_heads, config.mlp_dim, config.action_embed_hidden, config.dropout,
             config.predict_delta, 3 if config.gripper_frame_actions else 0)
-        centres = cell_centres_world(config.camera_view_size, config.patches_per_side)
+        centres = cell_centres_world(config.camera_view_size or 0.0, config.patches_per_side)
         self.register_buffer("patch_xy", torch.from_numpy(centres).float(), persistent=False)
         # Training-only linear patch decoder of the learned encoder (policy.recon_weight).
         self.patch_decoder = None
@@ -105,15 +111,48 @@ class DeformWMPolicy(PreTrainedPolicy):
         self._feature_cache: OrderedDict[bytes, Tensor] = OrderedDict()
         self.reset()
 
+    @staticmethod
+    def _adopt_dataset_geometry(config: DeformWMConfig, dataset_meta) -> dict | None:
+        """Camera geometry from the dataset's meta/deform_sim.json into the config (a flag that
+        contradicts it is an error); returns the file's settings for the checkpoint."""
+        root = getattr(dataset_meta, "root", None)
+        meta = read_simulator_meta(root) if root is not None else None
+        if meta is None:
+            if config.camera_view_size is None and config.gripper_frame_actions:
+                raise ValueError(f"dataset {root}: no {DATASET_SIM_FILE} (the camera geometry of its images); "
+                                 f"re-export it with deform-export or pass --policy.camera_view_size=M")
+            return None
+        where, camera = meta["_path"], meta["camera"]
+        check_camera(camera, where)
+        if config.camera_view_size is not None and not np.isclose(config.camera_view_size, camera["view_size"]):
+            raise ValueError(f"--policy.camera_view_size={config.camera_view_size} contradicts {where} "
+                             f"(camera.view_size={camera['view_size']}): drop the flag")
+        feat = config.input_features.get(config.image_key)
+        if feat is not None and int(feat.shape[-1]) != int(camera["image_size"]):
+            raise ValueError(f"{where}: camera.image_size={camera['image_size']} but the dataset's "
+                             f"{config.image_key} is {tuple(feat.shape)}")
+        config.camera_view_size = float(camera["view_size"])
+        return meta
+
     @classmethod
     def from_pretrained(cls, pretrained_name_or_path, *, strict: bool = True, **kwargs):
         """LeRobot's loader, but strict (a missing tensor is an error, not a log line) and
-        without reading ``encoder_weights``: a checkpoint already holds the DINOv2 weights."""
+        without reading ``encoder_weights``: a checkpoint already holds the DINOv2 weights.
+        Also reads the checkpoint's deform_sim.json (its training data's simulator)."""
         cls._loading_checkpoint = True
         try:
-            return super().from_pretrained(pretrained_name_or_path, strict=strict, **kwargs)
+            policy = super().from_pretrained(pretrained_name_or_path, strict=strict, **kwargs)
         finally:
             cls._loading_checkpoint = False
+        if policy.simulator_meta is None and Path(pretrained_name_or_path).is_dir():
+            policy.simulator_meta = read_simulator_meta(Path(pretrained_name_or_path) / CHECKPOINT_SIM_FILE)
+        return policy
+
+    def _save_pretrained(self, save_directory: Path, *args, **kwargs) -> None:
+        """LeRobot's save hook (every checkpoint of lerobot-train goes through it), plus deform_sim.json."""
+        super()._save_pretrained(save_directory, *args, **kwargs)
+        if self.simulator_meta is not None:
+            write_simulator_meta(self.simulator_meta, Path(save_directory))
 
     def get_optim_params(self):
         return [p for p in self.parameters() if p.requires_grad]

@@ -1,5 +1,6 @@
-"""Tiny artefacts shared by the evaluation tests (no tests here): a policy checkpoint saved the
-way training saves one, and a goal set made by the real simulator at a small size."""
+"""Tiny artefacts shared by the evaluation tests: a policy checkpoint saved the way training
+saves one (with the deform_sim.json of its tiny simulator), and a goal set made by the real
+simulator at a small size."""
 
 from __future__ import annotations
 
@@ -8,7 +9,8 @@ from pathlib import Path
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
-TINY_SIM = dict(n_particles=1000, grid_size=32)
+from tests.wm_fixtures import TINY_SIM
+
 TINY_SIM_FLAGS = ["--sim.n_particles=1000", "--sim.grid_size=32"]
 
 
@@ -17,7 +19,7 @@ def make_tiny_checkpoint(folder: Path, image_size: int = 224) -> Path:
     saved with its processors: `folder/pretrained_model`."""
     import torch
     from lerobot.configs.types import FeatureType, PolicyFeature
-    from tests.wm_fixtures import IMAGE_KEY, tiny_config
+    from tests.wm_fixtures import IMAGE_KEY, tiny_config, tiny_simulator_meta
 
     from policies.deform_wm.modeling_deform_wm import DeformWMPolicy
     from policies.deform_wm.processor_deform_wm import make_deform_wm_pre_post_processors
@@ -26,6 +28,7 @@ def make_tiny_checkpoint(folder: Path, image_size: int = 224) -> Path:
     cfg = tiny_config(cem_samples=4, cem_iterations=2, cem_elites=2, horizon=2,
                       input_features={IMAGE_KEY: PolicyFeature(FeatureType.VISUAL, (3, image_size, image_size))})
     policy = DeformWMPolicy(cfg)
+    policy.simulator_meta = tiny_simulator_meta(image_size)  # what training copies from the dataset
     out = Path(folder) / "pretrained_model"
     policy.save_pretrained(out)
     pre, post = make_deform_wm_pre_post_processors(policy.config)
