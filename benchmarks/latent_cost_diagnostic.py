@@ -14,11 +14,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from deform_dataset.config import RenderConfig, SimConfig
-from deform_dataset.render import downsample
 from deform_dataset.sim import PlasticineSim
 from eval.goals import GoalSet
-from eval.rollout import config_from_dict
+from eval.rollout import GripExecutor
+from eval.settings import load_settings
 from policies.deform_wm.modeling_deform_wm import DeformWMPolicy
 
 
@@ -26,10 +25,8 @@ def main() -> None:
     eval_dir, runs = Path(sys.argv[1]), sys.argv[2:]
     goals = GoalSet.load(eval_dir / "goals")
     results = json.loads((eval_dir / "results.json").read_text())
-    sim_cfg = config_from_dict(SimConfig, goals.sim, "goal set sim")
-    render_cfg = config_from_dict(RenderConfig, goals.render, "goal set render")
-    sim = PlasticineSim(sim_cfg, render=render_cfg)
-    start = downsample(sim.render(), sim.renderer.cfg.out_size)
+    st = load_settings(goal_set=goals, goals_where=str(eval_dir / "goals"))  # deform-eval's loader
+    start = GripExecutor(PlasticineSim(st.sim, st.grip, st.render), st.render.out_size).start().start_image
     print("run, goal: latent cost of  noop | true grips (n) | true first T | executed plan  (CD of the plan)")
     for run in runs:
         policy = DeformWMPolicy.from_pretrained(str(Path(run) / "checkpoints" / "last" / "pretrained_model")).eval()

@@ -144,6 +144,14 @@ class RenderConfig:
     view_size: float = 0.5  # m of floor across the image, centred on the origin
     blur: int = 4  # half-width of the height-map box blur (smooths particle splats)
 
+    def validate(self) -> None:
+        if not 1 <= self.out_size <= self.image_size:
+            raise ValueError(f"render.out_size={self.out_size}: expected 1..render.image_size={self.image_size}")
+        if not self.view_size > 0:
+            raise ValueError(f"render.view_size={self.view_size}: expected > 0 m")
+        if self.blur < 0:
+            raise ValueError(f"render.blur={self.blur}: expected >= 0")
+
 
 @dataclass
 class EpisodeConfig:

@@ -3,50 +3,62 @@ simulator, and compare with baselines on the same goals.
 
     deform-eval --policy.path=outputs/train/learned,outputs/train/dinov2 --output_dir=outputs/eval
 
-Writes results.json, results.md, results.png and rollouts.rrd into --output_dir, the goal set
-into <output_dir>/goals (reuse it with --goals.path), and an "Evaluation" section into each
-checkpoint's README.md. Methods: one per checkpoint ("deform_wm[<encoder>]"), then the
-baselines noop (the untouched cube), random (grips from the training distribution, mean over
---random.draws draws) and replay (the goal's own grips: about 0, proof of determinism).
+Writes results.json, results.md, results.png and rollouts.rrd into --output_dir (refusing to
+replace an earlier run's files without --overwrite=true), the goal set into <output_dir>/goals
+(reuse it with --goals.path), and an "Evaluation" section into each checkpoint's README.md.
+Methods: one per checkpoint ("deform_wm[<encoder>]"), then the baselines noop (the untouched
+cube), random (grips from the training distribution, mean over --random.draws draws) and replay
+(the goal's own grips: about 0, proof of determinism).
 
-Simulator settings come from the checkpoints' dataset (<dataset.root>/meta/deform_sim.json)
-when present, else from the goal set, else the defaults; --sim.*, --grip.*, --render.* flags
-override them. A flag that contradicts the training dataset, or a goal set made with other
-settings, is refused.
+Simulator settings come from the checkpoints (pretrained_model/deform_sim.json, copied from the
+training dataset by the policy when it was trained), else from the goal set, else the defaults
+(eval/settings.py). --sim.*, --grip.*, --render.* flags may only add to them: a flag that
+contradicts the checkpoint, or a goal set made with other settings, is refused.
+
+Three steps: ``resolve`` checks every input and flag before anything is simulated; ``run_suite``
+runs each method (a function (goal set, executor, settings) -> one GoalRun per goal) and scores
+the rollouts against the goals; ``write_reports`` writes the files. A method plans with the
+policy's ``plan`` (no history, no warm start: the paper's protocol); lerobot-eval drives the same
+planner through ``select_action``, which from a fresh episode gives the same plan
+(tests/test_planner.py::test_select_action_and_plan_agree_from_a_fresh_episode).
 """
 
 from __future__ import annotations
 
-import copy
-import json
 import logging
 import os
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import draccus
 import numpy as np
 
-from deform_dataset.config import GripConfig, RenderConfig, SimConfig
 from eval import report
 from eval.cards import update_model_card
-from eval.goals import GOAL_SEED_BASE, IGNORED_SIM_FIELDS, GoalSet, action_array, config_diff, make_goal_set, plain_dict
+from eval.goals import GOAL_SEED_BASE, GoalSet, action_array, make_goal_set, plain_dict
 from eval.metrics import SHAPE_METRICS
-from eval.rollout import config_from_dict, execute_grip, read_dataset_sim_json, start_rollout
+from eval.rollout import GripExecutor, Rollout, score
+from eval.settings import GripOverrides, RenderOverrides, SimOverrides, SimSettings, given, load_settings
 
 log = logging.getLogger("deform-eval")
 RANDOM_SEED_BASE = 2_000_000  # random-baseline grips: seed RANDOM_SEED_BASE + 1000 * goal + draw
+OUTPUT_FILES = ("results.json", "results.md", "results.png", "rollouts.rrd", "rollouts.partial.rrd")
 
 
 @dataclass
 class GoalsArgs:
     path: str | None = None  # an existing goal set folder; None: make one into <output_dir>/goals
-    num: int = 5
-    min_grips: int = 4  # training episodes have 3 grips: 4-6 makes them out of distribution
-    max_grips: int = 6
-    seed_base: int = GOAL_SEED_BASE  # goal k uses seed seed_base + k (held out from training's 0..E-1)
+    num: int | None = None  # None: 5 (or the goal set's); given with --goals.path, it must match it
+    min_grips: int | None = None  # None: 4 (training episodes have 3 grips: 4-6 is out of distribution)
+    max_grips: int | None = None  # None: 6
+    seed_base: int | None = None  # None: GOAL_SEED_BASE; goal k uses seed seed_base + k
+
+    def resolved(self) -> dict:
+        defaults = {"num": 5, "min_grips": 4, "max_grips": 6, "seed_base": GOAL_SEED_BASE}
+        return {k: d if getattr(self, k) is None else getattr(self, k) for k, d in defaults.items()}
 
 
 @dataclass
@@ -73,20 +85,48 @@ class RandomArgs:
 @dataclass
 class EvalConfig:
     output_dir: str = "outputs/eval"
+    overwrite: bool = False  # replace an earlier run's results in --output_dir
     policy: PolicyArgs = field(default_factory=PolicyArgs)
     goals: GoalsArgs = field(default_factory=GoalsArgs)
     plan: PlanArgs = field(default_factory=PlanArgs)
     random: RandomArgs = field(default_factory=RandomArgs)
     mpc: bool = False
     baselines: bool = True
-    sim: SimConfig = field(default_factory=SimConfig)
-    grip: GripConfig = field(default_factory=GripConfig)
-    render: RenderConfig = field(default_factory=RenderConfig)
+    # Only what is given: the checkpoint's simulator is the base (eval/settings.py).
+    sim: SimOverrides = field(default_factory=SimOverrides)
+    grip: GripOverrides = field(default_factory=GripOverrides)
+    render: RenderOverrides = field(default_factory=RenderOverrides)
     rerun_max_points: int = 2000
     update_cards: bool = True
 
 
-# ---- checkpoints ------------------------------------------------------------------------------
+DEFAULT_HORIZON = 3  # grips per rollout when no checkpoint gives one (baselines only)
+
+
+# ---- 1. resolve: every input and flag checked before anything is simulated ---------------------
+@dataclass
+class RunSettings:
+    """What the methods need besides the goals and the simulator."""
+
+    horizon: int
+    mpc: bool
+    random_draws: int
+    grip_cfg: object
+    progress: Callable[[], None] = lambda: None  # called once per goal and method
+
+
+@dataclass
+class Resolved:
+    out_dir: Path
+    ckpts: list[Path]
+    policies: list
+    names: list[str]
+    settings: SimSettings
+    run: RunSettings
+    goal_set: GoalSet | None  # None: made into out_dir/goals by run()
+    goals_spec: dict
+
+
 def resolve_checkpoint(path: str) -> Path:
     """A training output folder, a checkpoints/<step> folder or a pretrained_model folder."""
     p = Path(path)
@@ -99,18 +139,44 @@ def resolve_checkpoint(path: str) -> Path:
     )
 
 
+def _at_least(flag: str, value, low: int = 1) -> None:
+    if value is not None and value < low:
+        raise ValueError(f"{flag}={value}: expected >= {low}")
+
+
+def check_numeric_flags(args: EvalConfig) -> None:
+    """Range checks of the overrides that are not a simulator setting (those: SimConfig.validate)."""
+    p = args.plan
+    for name in ("horizon", "samples", "iterations", "elites", "cost_pool"):
+        _at_least(f"--plan.{name}", getattr(p, name))
+    _at_least("--random.draws", args.random.draws)
+    _at_least("--rerun_max_points", args.rerun_max_points)
+    _at_least("--goals.num", args.goals.num)
+    _at_least("--goals.min_grips", args.goals.min_grips)
+    _at_least("--goals.seed_base", args.goals.seed_base, 0)
+    spec = args.goals.resolved()
+    if spec["max_grips"] < spec["min_grips"]:
+        raise ValueError(f"--goals.max_grips={spec['max_grips']}: expected >= goals.min_grips={spec['min_grips']}")
+
+
 def load_policy(ckpt: Path, args: EvalConfig):
     import torch
 
     from policies.deform_wm.modeling_deform_wm import DeformWMPolicy
+    from policies.deform_wm.simulator_meta import CHECKPOINT_SIM_FILE
 
     policy = DeformWMPolicy.from_pretrained(ckpt)
+    if policy.simulator_meta is None:
+        raise FileNotFoundError(
+            f"{ckpt / CHECKPOINT_SIM_FILE}: missing, so the simulator this policy was trained in is unknown "
+            f"(checkpoints from before it was copied there): copy the training dataset's meta/deform_sim.json "
+            f"to {ckpt / CHECKPOINT_SIM_FILE}")
     policy.to(args.policy.device).eval()
     c, p = policy.config, args.plan
-    c.cem_samples = p.samples or c.cem_samples
-    c.cem_iterations = p.iterations or c.cem_iterations
-    c.cem_elites = min(p.elites or c.cem_elites, c.cem_samples)
-    c.cem_cost_pool = p.cost_pool or c.cem_cost_pool
+    c.cem_samples = c.cem_samples if p.samples is None else p.samples
+    c.cem_iterations = c.cem_iterations if p.iterations is None else p.iterations
+    c.cem_elites = min(c.cem_elites if p.elites is None else p.elites, c.cem_samples)
+    c.cem_cost_pool = c.cem_cost_pool if p.cost_pool is None else p.cost_pool
     if not 1 <= c.cem_cost_pool <= c.patches_per_side:
         raise ValueError(f"--plan.cost_pool={c.cem_cost_pool}: expected 1..{c.patches_per_side} "
                          f"(patches per side of {ckpt})")
@@ -126,19 +192,6 @@ def policy_image_size(policy, ckpt: Path) -> int:
     return int(feat.shape[-1])
 
 
-def dataset_sim_of(ckpt: Path) -> dict | None:
-    """meta/deform_sim.json of the dataset the checkpoint was trained on, if it can be found."""
-    tc = ckpt / "train_config.json"
-    if not tc.is_file():
-        return None
-    root = (json.loads(tc.read_text()).get("dataset") or {}).get("root")
-    found = read_dataset_sim_json(root) if root else None
-    if root and found is None:
-        log.warning("%s: dataset.root=%s has no meta/deform_sim.json (moved, or a relative path from another "
-                    "folder?): simulator settings fall back to the goal set or the defaults", tc, root)
-    return found
-
-
 def method_names(ckpts: list[Path], policies) -> list[str]:
     names = [f"deform_wm[{p.config.encoder}]" for p in policies]
     if len(set(names)) < len(names):  # two checkpoints with the same encoder: add the run folder
@@ -151,266 +204,307 @@ def _run_name(ckpt: Path) -> str:
     return parts[-4] if len(parts) >= 4 and parts[-3] == "checkpoints" else ckpt.resolve().parent.name
 
 
-# ---- simulator settings -----------------------------------------------------------------------
-def explicit_flags(argv: list[str]) -> set[str]:
-    """Dotted keys given on the command line (e.g. 'sim.n_particles')."""
-    keys = set()
-    for a in argv:
-        if a.startswith("--") and "=" in a:
-            keys.add(a[2:].split("=", 1)[0])
-    return keys
-
-
-def resolve_sim_settings(args: EvalConfig, flags: set[str], dataset_sims: list[dict], goal_set: GoalSet | None):
-    """Base = the training dataset's settings (else the goal set's, else defaults); flags override."""
-    base: dict[str, dict] = {}
-    source = "defaults"
-    if dataset_sims:
-        ref = dataset_sims[0]
-        for other in dataset_sims[1:]:
-            for part in ("sim", "grip", "render"):
-                probs = config_diff(part, ref.get(part, {}), other.get(part, {}), IGNORED_SIM_FIELDS)
-                if probs:
-                    raise ValueError(f"the checkpoints were trained on datasets with different simulators "
-                                     f"({ref['_path']} vs {other['_path']}): " + "; ".join(probs))
-        base, source = {k: v for k, v in ref.items() if k != "_path"}, ref["_path"]
-    elif goal_set is not None:
-        base, source = {"sim": goal_set.sim, "grip": goal_set.grip, "render": goal_set.render}, "goal set"
-    out = {}
-    for part, cls in (("sim", SimConfig), ("grip", GripConfig), ("render", RenderConfig)):
-        cfg = config_from_dict(cls, base[part], f"{source}: {part}") if part in base else cls()
-        given = getattr(args, part)
-        for key in sorted(k for k in flags if k.startswith(part + ".")):
-            name = key.split(".")[1]
-            if not hasattr(cfg, name):
-                continue
-            value = copy.deepcopy(getattr(given, name))
-            if dataset_sims and part in base and name in base[part] and name not in IGNORED_SIM_FIELDS:
-                stored = base[part][name]
-                if plain_dict({"v": value})["v"] != stored:
-                    raise ValueError(
-                        f"--{key}={value!r} contradicts the training dataset ({source}: {part}.{name}={stored!r}); "
-                        f"the policy was trained on that simulator. Drop the flag to evaluate in it.")
-            setattr(cfg, name, value)
-        out[part] = cfg
-    out["sim"].validate()
-    return out["sim"], out["grip"], out["render"], source
-
-
-# ---- rollouts ---------------------------------------------------------------------------------
-def run_actions(sim, goal, actions, out_size, label):
-    ro = start_rollout(sim, goal, out_size)
-    for j, a in enumerate(actions):
-        ro.grips.append(execute_grip(sim, a, goal, out_size, where=f"{label}, goal {goal.index}, grip {j + 1}"))
-    return ro
-
-
-def random_actions(rng, grip_cfg, n: int) -> np.ndarray:
-    from deform_dataset.episodes import sample_grip
-
-    return np.stack([action_array(sample_grip(rng, grip_cfg)) for _ in range(n)])
-
-
-def per_goal_entry(goal, ro, plan_time=None, latent_cost=None, extra=None) -> dict:
-    m = ro.final_metrics
-    entry = {"goal": goal.index, "seed": goal.seed, "chamfer_sq": m["chamfer_sq"], "chamfer_l2": m["chamfer_l2"],
-             "image_mse": m["image_mse"], "plan_time_s": plan_time, "final_latent_cost": latent_cost,
-             "actions": [g.action.tolist() for g in ro.grips],
-             "chamfer_l2_per_grip": [ro.start_metrics["chamfer_l2"]] + [g.metrics["chamfer_l2"] for g in ro.grips]}
-    # The final image rides along for the figure; popped before results.json is written.
-    return entry | (extra or {}) | {"_final_image": ro.final_image}
-
-
-def log_rollout(recorder, method, goal, ro, plans=()) -> None:
-    root = recorder.begin_rollout(method, goal.index, goal.image_224, goal.particles, ro.start_image,
-                                  ro.start_particles, ro.start_metrics)
-    for grip_index, costs in plans:
-        recorder.log_plan(root, grip_index, costs)
-    for j, g in enumerate(ro.grips):
-        recorder.log_grip(root, j + 1, g.image, g.particles, g.fingers, g.action, g.metrics)
-    recorder.end_rollout()
-
-
-def evaluate_policy(policy, name, goal_set, sim, grip_cfg, out_size, args, horizon, recorder, bar):
-    """Open loop: one batched CEM plan for all goals, then execute. MPC: per goal, replan after
-    every grip over the remaining grips (the horizon shrinks, so every method makes `horizon` grips)."""
-    goals = goal_set.goals
-    start = start_rollout(sim, goals[0], out_size).start_image
-    per_goal = []
-    if not args.mpc:
-        acts, info = policy.plan(np.stack([start] * len(goals)), np.stack([g.image_224 for g in goals]), horizon)
-        share = info["plan_time_s"] / len(goals)  # one batched plan: each goal's share of its time
-        for k, g in enumerate(goals):
-            ro = run_actions(sim, g, acts[k], out_size, name)
-            per_goal.append(per_goal_entry(g, ro, share, float(info["final_cost"][k])))
-            log_rollout(recorder, name, g, ro, [(1, info["cem_costs"][k])])
-            bar.update(1)
-        return per_goal
-    for g in goals:
-        policy.reset()
-        ro = start_rollout(sim, g, out_size)
-        plans, t_plan, cost = [], 0.0, None
-        for j in range(horizon):
-            acts, info = policy.plan(ro.final_image[None], g.image_224[None], horizon - j)
-            t_plan += info["plan_time_s"]
-            cost = float(info["final_cost"][0])
-            plans.append((j + 1, info["cem_costs"][0]))
-            a = acts[0, 0]
-            ro.grips.append(execute_grip(sim, a, g, out_size, where=f"{name}, goal {g.index}, grip {j + 1}"))
-        per_goal.append(per_goal_entry(g, ro, t_plan, cost))
-        log_rollout(recorder, name, g, ro, plans)
-        bar.update(1)
-    return per_goal
-
-
-def evaluate_baselines(goal_set, sim, grip_cfg, out_size, args, horizon, recorder, bar) -> dict:
-    out = {"noop": [], "random": [], "replay": []}
-    for g in goal_set.goals:
-        ro = run_actions(sim, g, [], out_size, "noop")
-        out["noop"].append(per_goal_entry(g, ro))
-        log_rollout(recorder, "noop", g, ro)
-        bar.update(1)
-        draws = []
-        for d in range(args.random.draws):
-            rng = np.random.default_rng(RANDOM_SEED_BASE + 1000 * g.seed + d)
-            ro = run_actions(sim, g, random_actions(rng, grip_cfg, horizon), out_size, f"random draw {d}")
-            draws.append(per_goal_entry(g, ro))
-            if d == 0:
-                log_rollout(recorder, "random", g, ro)  # the recording shows draw 0; results average all
-        mean = {k: float(np.mean([e[k] for e in draws])) for k in SHAPE_METRICS}
-        out["random"].append(draws[0] | mean | {"draws": [{k: e[k] for k in mean} | {"actions": e["actions"]}
-                                                          for e in draws]})  # figure: draw 0's image
-        bar.update(1)
-        ro = run_actions(sim, g, g.actions, out_size, "replay")
-        out["replay"].append(per_goal_entry(g, ro))
-        log_rollout(recorder, "replay", g, ro)
-        bar.update(1)
-    return out
-
-
-# ---- main -------------------------------------------------------------------------------------
 def split_policy_paths(args: EvalConfig) -> list[str]:
     if not args.policy.path:
         return []
     return [p for p in str(args.policy.path).strip("[]").split(",") if p.strip()]
 
 
-def run(args: EvalConfig, flags: set[str] | None = None) -> dict:
+def check_output_dir(out_dir: Path, overwrite: bool, goals_given: bool) -> None:
+    """Refuse to replace an earlier run's files; with --overwrite, remove them first so the folder
+    never mixes two runs (results.json is written last: its presence means a complete run)."""
+    old = [n for n in OUTPUT_FILES if (out_dir / n).exists()]
+    if old and not overwrite:
+        raise FileExistsError(f"--output_dir={out_dir} holds an earlier evaluation ({', '.join(old)}): "
+                              f"pass --overwrite=true to replace it, or choose another --output_dir")
+    if not goals_given and (out_dir / "goals").exists():
+        raise FileExistsError(f"{out_dir / 'goals'} exists: pass --goals.path={out_dir / 'goals'} to reuse it, "
+                              f"or another --output_dir")
+    probe = out_dir if out_dir.exists() else next(p for p in out_dir.parents if p.exists())
+    if not os.access(probe, os.W_OK):
+        raise PermissionError(f"--output_dir={out_dir}: {probe} is not writable")
+
+
+def check_cards_writable(ckpts: list[Path]) -> None:
+    for ckpt in ckpts:
+        card = ckpt / "README.md"
+        if not os.access(ckpt, os.W_OK) or (card.exists() and not os.access(card, os.W_OK)):
+            raise PermissionError(f"{card}: not writable, so the evaluation cannot go into the model card; "
+                                  f"pass --update_cards=false (the results still go to --output_dir)")
+
+
+def resolve(args: EvalConfig) -> Resolved:
+    check_numeric_flags(args)
+    out_dir = Path(args.output_dir)
+    ckpts = [resolve_checkpoint(p) for p in split_policy_paths(args)]
+    if not ckpts and not args.baselines:
+        raise ValueError("nothing to evaluate: give --policy.path or leave --baselines=true")
+    if not ckpts:
+        log.warning("no --policy.path given: evaluating the baselines only (noop, random, replay)")
+    check_output_dir(out_dir, args.overwrite, args.goals.path is not None)
+    if args.update_cards:
+        check_cards_writable(ckpts)
+    goal_set = GoalSet.load(args.goals.path) if args.goals.path else None
+    if goal_set is not None:
+        for key in ("num", "min_grips", "max_grips", "seed_base"):
+            stored = len(goal_set) if key == "num" else getattr(goal_set, key)
+            value = getattr(args.goals, key)
+            if value is not None and value != stored:
+                raise ValueError(f"--goals.{key}={value} but the goal set {args.goals.path} has {key}={stored}: "
+                                 f"drop the flag, or omit --goals.path to make a new set")
+    policies = [load_policy(c, args) for c in ckpts]
+    overrides = {"sim": given(args.sim), "grip": given(args.grip), "render": given(args.render)}
+    settings = load_settings([p.simulator_meta for p in policies], goal_set, str(args.goals.path), overrides)
+    for c, p in zip(ckpts, policies, strict=True):
+        size = policy_image_size(p, c)
+        if size != settings.render.out_size:
+            raise ValueError(f"{c}: the policy was trained on {size}px images ({p.config.image_key}), but the "
+                             f"evaluation renders {settings.render.out_size}px (render.out_size): they must match")
+    horizon = args.plan.horizon or (policies[0].config.horizon if policies else DEFAULT_HORIZON)
+    run = RunSettings(horizon, args.mpc, args.random.draws, settings.grip)
+    return Resolved(out_dir, ckpts, policies, method_names(ckpts, policies), settings, run, goal_set,
+                    args.goals.resolved())
+
+
+# ---- 2. methods: (goal set, executor, settings) -> one GoalRun per goal --------------------------
+@dataclass
+class GoalRun:
+    rollout: Rollout
+    plan_time_s: float | None = None
+    final_latent_cost: float | None = None
+    plans: list = field(default_factory=list)  # (grip index, CEM cost per iteration), for the recording
+    draws: list[Rollout] = field(default_factory=list)  # several draws (random): rollout is draws[0]
+
+
+@dataclass
+class Method:
+    name: str
+    run: Callable[[GoalSet, GripExecutor, RunSettings], list[GoalRun]]
+    describe: dict  # what results.json says about it besides the numbers
+
+
+def policy_method(name: str, ckpt: Path, policy, horizon: int) -> Method:
+    def run(goal_set: GoalSet, executor: GripExecutor, s: RunSettings) -> list[GoalRun]:
+        return (plan_mpc if s.mpc else plan_open_loop)(policy, name, goal_set, executor, s)
+
+    c = policy.config
+    return Method(name, run, {"kind": "policy", "checkpoint": str(ckpt), "encoder": c.encoder,
+                              "cem": {"samples": c.cem_samples, "iterations": c.cem_iterations,
+                                      "elites": c.cem_elites, "cost_pool": c.cem_cost_pool, "horizon": horizon}})
+
+
+def plan_open_loop(policy, name, goal_set, executor, s: RunSettings) -> list[GoalRun]:
+    """One batched CEM plan for all goals from the untouched cube, then execute each."""
+    goals = goal_set.goals
+    start = executor.start().start_image
+    acts, info = policy.plan(np.stack([start] * len(goals)), np.stack([g.image_224 for g in goals]), s.horizon)
+    share = info["plan_time_s"] / len(goals)  # one batched plan: each goal's share of its time
+    runs = []
+    for k, g in enumerate(goals):
+        ro = executor.run(acts[k], where=f"{name}, goal {g.index}")
+        runs.append(GoalRun(ro, share, float(info["final_cost"][k]), [(1, info["cem_costs"][k])]))
+        s.progress()
+    return runs
+
+
+def plan_mpc(policy, name, goal_set, executor, s: RunSettings) -> list[GoalRun]:
+    """Per goal, replan after every grip over the remaining grips (the horizon shrinks, so every
+    method makes `horizon` grips)."""
+    runs = []
+    for g in goal_set.goals:
+        ro = executor.start()
+        run = GoalRun(ro, 0.0)
+        for j in range(s.horizon):
+            acts, info = policy.plan(ro.final_image[None], g.image_224[None], s.horizon - j)
+            run.plan_time_s += info["plan_time_s"]
+            run.final_latent_cost = float(info["final_cost"][0])
+            run.plans.append((j + 1, info["cem_costs"][0]))
+            executor.grip(ro, acts[0, 0], where=f"{name}, goal {g.index}, grip {j + 1}")
+        runs.append(run)
+        s.progress()
+    return runs
+
+
+def noop(goal_set, executor, s: RunSettings) -> list[GoalRun]:
+    runs = []
+    for g in goal_set.goals:
+        runs.append(GoalRun(executor.run([], where=f"noop, goal {g.index}")))
+        s.progress()
+    return runs
+
+
+def random_grips(goal_set, executor, s: RunSettings) -> list[GoalRun]:
+    from deform_dataset.episodes import sample_grip
+
+    runs = []
+    for g in goal_set.goals:
+        draws = []
+        for d in range(s.random_draws):
+            rng = np.random.default_rng(RANDOM_SEED_BASE + 1000 * g.seed + d)
+            actions = np.stack([action_array(sample_grip(rng, s.grip_cfg)) for _ in range(s.horizon)])
+            draws.append(executor.run(actions, where=f"random draw {d}, goal {g.index}"))
+        runs.append(GoalRun(draws[0], draws=draws))  # the recording and the figure show draw 0
+        s.progress()
+    return runs
+
+
+def replay(goal_set, executor, s: RunSettings) -> list[GoalRun]:
+    runs = []
+    for g in goal_set.goals:
+        runs.append(GoalRun(executor.run(g.actions, where=f"replay, goal {g.index}")))
+        s.progress()
+    return runs
+
+
+def baselines(random_draws: int) -> list[Method]:
+    return [Method("noop", noop, {"kind": "noop"}),
+            Method("random", random_grips, {"kind": "random", "draws": random_draws}),
+            Method("replay", replay, {"kind": "replay"})]
+
+
+# ---- scoring and one suite ---------------------------------------------------------------------
+def per_goal_entry(goal, ro: Rollout, scores: list[dict], plan_time=None, latent_cost=None) -> dict:
+    final = scores[-1]
+    return {"goal": goal.index, "seed": goal.seed, "chamfer_sq": final["chamfer_sq"], "chamfer_l2": final["chamfer_l2"],
+            "image_mse": final["image_mse"], "plan_time_s": plan_time, "final_latent_cost": latent_cost,
+            "actions": [g.action.tolist() for g in ro.grips],
+            "chamfer_l2_per_grip": [m["chamfer_l2"] for m in scores]}
+
+
+def goal_result(goal, run: GoalRun) -> tuple[dict, list[dict]]:
+    """results.json's entry for one goal, and the per-state scores of the recorded rollout."""
+    scores = score(run.rollout, goal)
+    entry = per_goal_entry(goal, run.rollout, scores, run.plan_time_s, run.final_latent_cost)
+    if run.draws:
+        draws = [per_goal_entry(goal, ro, score(ro, goal)) for ro in run.draws]
+        mean = {k: float(np.mean([e[k] for e in draws])) for k in SHAPE_METRICS}
+        entry = draws[0] | mean | {"draws": [{k: e[k] for k in mean} | {"actions": e["actions"]} for e in draws]}
+    return entry, scores
+
+
+def log_rollout(recorder, method: str, goal, run: GoalRun, scores: list[dict]) -> None:
+    ro = run.rollout
+    root = recorder.begin_rollout(method, goal.index, goal.image_224, goal.particles, ro.start_image,
+                                  ro.start_particles, scores[0])
+    for grip_index, costs in run.plans:
+        recorder.log_plan(root, grip_index, costs)
+    for j, (g, m) in enumerate(zip(ro.grips, scores[1:], strict=True)):
+        recorder.log_grip(root, j + 1, g.image, g.particles, g.fingers, g.action, m)
+    recorder.end_rollout()
+
+
+def run_suite(methods: list[Method], goal_set: GoalSet, executor: GripExecutor, s: RunSettings,
+              recorder) -> tuple[dict, dict]:
+    """Every method on every goal of one goal set -> (results.json's "methods", final images)."""
+    out, finals = {}, {}
+    for m in methods:
+        runs = m.run(goal_set, executor, s)
+        per_goal = []
+        for g, run in zip(goal_set.goals, runs, strict=True):
+            entry, scores = goal_result(g, run)
+            log_rollout(recorder, m.name, g, run, scores)
+            per_goal.append(entry)
+        mean, std = report.summarize(per_goal)
+        out[m.name] = m.describe | {"mean": mean, "std": std, "per_goal": per_goal}
+        finals[m.name] = [run.rollout.final_image for run in runs]
+    return out, finals
+
+
+def goal_set_summary(goal_set: GoalSet, path: Path) -> dict:
+    return {"path": str(path), "seeds": [g.seed for g in goal_set.goals],
+            "num_grips": [len(g.actions) for g in goal_set.goals], "min_grips": goal_set.min_grips,
+            "max_grips": goal_set.max_grips, "n_particles": goal_set.n_particles}
+
+
+# ---- 3. reports ----------------------------------------------------------------------------------
+def write_reports(out_dir: Path, results: dict, goal_set: GoalSet, finals: dict) -> None:
+    """The figure and the markdown first, results.json last: a results.json means a complete run."""
+    report.make_figure(out_dir / "results.png", [g.image_224 for g in goal_set.goals], finals, results)
+    report.write_results_md(out_dir / "results.md", results)
+    report.write_results_json(out_dir / "results.json", results)
+
+
+def update_cards(ckpts: list[Path], results: dict, goal_set: GoalSet, mpc: bool) -> None:
+    table = report.results_table(results)
+    for ckpt in ckpts:
+        try:
+            update_model_card(ckpt, f"Goal reaching on {len(goal_set)} out-of-distribution goals "
+                                    f"({goal_set.min_grips}-{goal_set.max_grips} grips; seeds {results['goal_set']['seeds']}), "
+                                    f"{'MPC' if mpc else 'open loop'}, written by deform-eval:\n\n{table}\n")
+        except OSError as e:  # the results are already written: a card is not worth losing them
+            log.error("could not update the model card in %s (%s); the results are in results.json", ckpt, e)
+
+
+# ---- main ----------------------------------------------------------------------------------------
+def run(args: EvalConfig) -> dict:
     from tqdm import tqdm
 
     from deform_dataset.sim import PlasticineSim
     from eval.rerun_log import RolloutRecorder
 
-    flags = flags or set()
     t_start = time.perf_counter()
-    out_dir = Path(args.output_dir)
-    ckpts = [resolve_checkpoint(p) for p in split_policy_paths(args)]
-    if not ckpts and not args.baselines:
-        raise ValueError("nothing to evaluate: give --policy.path or leave --baselines=true")
-    goal_set = GoalSet.load(args.goals.path) if args.goals.path else None
-    dataset_sims = [d for d in (dataset_sim_of(c) for c in ckpts) if d is not None]
-    sim_cfg, grip_cfg, render_cfg, source = resolve_sim_settings(args, flags, dataset_sims, goal_set)
-    log.info("simulator settings from %s", source)
-    policies = [load_policy(c, args) for c in ckpts]
-    for c, p in zip(ckpts, policies, strict=True):
-        size = policy_image_size(p, c)
-        if size != render_cfg.out_size:
-            raise ValueError(f"{c}: the policy was trained on {size}px images ({p.config.image_key}), but the "
-                             f"evaluation renders {render_cfg.out_size}px (render.out_size): they must match")
-    names = method_names(ckpts, policies)
-    horizon = args.plan.horizon or (policies[0].config.horizon if policies else 3)
-
-    if goal_set is not None:  # every refusal before the simulator is built: errors come fast
-        goals_path = Path(args.goals.path)
-        goal_set.check_compatible(sim_cfg, grip_cfg, render_cfg, str(goals_path))
-        for key in ("num", "min_grips", "max_grips", "seed_base"):
-            stored = len(goal_set) if key == "num" else getattr(goal_set, key)
-            if f"goals.{key}" in flags and getattr(args.goals, key) != stored:
-                raise ValueError(f"--goals.{key}={getattr(args.goals, key)} but the goal set {goals_path} has "
-                                 f"{key}={stored}: drop the flag, or omit --goals.path to make a new set")
-    goals_dir = out_dir / "goals"
-    if goal_set is None and goals_dir.exists():
-        raise FileExistsError(f"{goals_dir} exists: pass --goals.path={goals_dir} to reuse it, or another --output_dir")
-
-    sim = PlasticineSim(sim_cfg, grip_cfg, render_cfg)
-    if goal_set is None:
-        with tqdm(total=args.goals.num, desc="making goals", unit="goal") as goal_bar:
-            goal_set = make_goal_set(sim, sim_cfg, grip_cfg, render_cfg, args.goals.num, args.goals.min_grips,
-                                     args.goals.max_grips, args.goals.seed_base, progress=lambda k: goal_bar.update(1))
-        goals_path = goal_set.save(goals_dir)
-
-    all_methods = names + (["noop", "random", "replay"] if args.baselines else [])
+    r = resolve(args)
+    st = r.settings
+    log.info("simulator settings from %s", st.source)
+    out_dir = r.out_dir
     out_dir.mkdir(parents=True, exist_ok=True)
-    rrd_path = out_dir / "rollouts.rrd"
-    # Written as rollouts.partial.rrd (flushed after every rollout, so a crash keeps what finished)
+    for name in OUTPUT_FILES:  # --overwrite: the earlier run's files go before any new one appears
+        (out_dir / name).unlink(missing_ok=True)
+
+    sim = PlasticineSim(st.sim, st.grip, st.render)
+    executor = GripExecutor(sim, st.render.out_size)
+    goal_set, goals_path = r.goal_set, Path(args.goals.path) if args.goals.path else None
+    if goal_set is None:
+        spec = r.goals_spec
+        with tqdm(total=spec["num"], desc="making goals", unit="goal") as goal_bar:
+            goal_set = make_goal_set(sim, st.sim, st.grip, st.render, spec["num"], spec["min_grips"],
+                                     spec["max_grips"], spec["seed_base"], progress=lambda k: goal_bar.update(1))
+        goals_path = goal_set.save(out_dir / "goals")
+
+    methods = [policy_method(n, c, p, r.run.horizon) for n, c, p in zip(r.names, r.ckpts, r.policies, strict=True)]
+    if args.baselines:
+        methods += baselines(args.random.draws)
+    # Written as rollouts.partial.rrd (flushed after every method, so a crash keeps what finished)
     # and renamed when complete: a rollouts.rrd is always a whole recording.
-    recorder = RolloutRecorder(out_dir / "rollouts.partial.rrd", all_methods, len(goal_set), sim_cfg.n_particles,
-                               max_points=args.rerun_max_points,
+    recorder = RolloutRecorder(out_dir / "rollouts.partial.rrd", [m.name for m in methods], len(goal_set),
+                               st.sim.n_particles, max_points=args.rerun_max_points,
                                recording_id=f"deform_wm_eval-{time.strftime('%Y%m%dT%H%M%S')}-{os.getpid()}")
-    per_method: dict[str, list] = {}
-    kinds: dict[str, dict] = {}
-    bar = tqdm(total=len(goal_set) * len(all_methods), desc="goals x methods", unit="rollout")
+    bar = tqdm(total=len(goal_set) * len(methods), desc="goals x methods", unit="rollout")
+    r.run.progress = lambda: bar.update(1)
     try:
-        for name, ckpt, policy in zip(names, ckpts, policies, strict=True):
-            bar.set_postfix_str(name)
-            per_method[name] = evaluate_policy(policy, name, goal_set, sim, grip_cfg, render_cfg.out_size,
-                                               args, horizon, recorder, bar)
-            c = policy.config
-            kinds[name] = {"kind": "policy", "checkpoint": str(ckpt), "encoder": c.encoder,
-                           "cem": {"samples": c.cem_samples, "iterations": c.cem_iterations,
-                                   "elites": c.cem_elites, "cost_pool": c.cem_cost_pool,
-                                   "horizon": horizon}}
-        if args.baselines:
-            bar.set_postfix_str("baselines")
-            per_method |= evaluate_baselines(goal_set, sim, grip_cfg, render_cfg.out_size, args, horizon,
-                                             recorder, bar)
-            kinds |= {"noop": {"kind": "noop"}, "random": {"kind": "random", "draws": args.random.draws},
-                      "replay": {"kind": "replay"}}
+        per_method, finals = run_suite(methods, goal_set, executor, r.run, recorder)
     finally:
         bar.close()
         recorder.close()
-    os.replace(recorder.path, rrd_path)
-    finals = {name: [e.pop("_final_image") for e in per_method[name]] for name in all_methods}
+    os.replace(recorder.path, out_dir / "rollouts.rrd")
 
     results = {
-        "config": {"policy_paths": [str(c) for c in ckpts], "mpc": args.mpc, "horizon": horizon,
-                   "random_draws": args.random.draws, "image_size": render_cfg.out_size,
-                   "plan_seed": args.plan.seed, "settings_source": source,
-                   "sim": plain_dict(sim_cfg), "grip": plain_dict(grip_cfg), "render": plain_dict(render_cfg)},
-        "goal_set": {"path": str(goals_path), "seeds": [g.seed for g in goal_set.goals],
-                     "num_grips": [len(g.actions) for g in goal_set.goals], "min_grips": goal_set.min_grips,
-                     "max_grips": goal_set.max_grips, "n_particles": goal_set.n_particles},
-        "methods": {},
-        "wall_time_s": None,
+        "config": {"policy_paths": [str(c) for c in r.ckpts], "mpc": args.mpc, "horizon": r.run.horizon,
+                   "random_draws": args.random.draws, "image_size": st.render.out_size,
+                   "plan_seed": args.plan.seed, "settings_source": st.source,
+                   "sim": plain_dict(st.sim), "grip": plain_dict(st.grip), "render": plain_dict(st.render)},
+        "goal_set": goal_set_summary(goal_set, goals_path),
+        "methods": per_method,
+        "wall_time_s": time.perf_counter() - t_start,
     }
-    for name in all_methods:
-        mean, std = report.summarize(per_method[name])
-        results["methods"][name] = kinds[name] | {"mean": mean, "std": std, "per_goal": per_method[name]}
-    results["wall_time_s"] = time.perf_counter() - t_start
-    report.write_results_json(out_dir / "results.json", results)
-    report.write_results_md(out_dir / "results.md", results)
-    report.make_figure(out_dir / "results.png", [g.image_224 for g in goal_set.goals], finals, results)
+    write_reports(out_dir, results, goal_set, finals)
     if args.update_cards:
-        table = report.results_table(results)
-        for ckpt in ckpts:
-            update_model_card(ckpt, f"Goal reaching on {len(goal_set)} out-of-distribution goals "
-                                    f"({goal_set.min_grips}-{goal_set.max_grips} grips; seeds {results['goal_set']['seeds']}), "
-                                    f"{'MPC' if args.mpc else 'open loop'}, written by deform-eval:\n\n{table}\n")
+        update_cards(r.ckpts, results, goal_set, args.mpc)
     return results
 
 
-def parse_args(argv: list[str]) -> tuple[EvalConfig, set[str]]:
+def parse_args(argv: list[str]) -> EvalConfig:
     # Several --policy.path flags -> one comma-separated value (draccus keeps only the last).
     paths = [a.split("=", 1)[1] for a in argv if a.startswith("--policy.path=")]
     argv = [a for a in argv if not a.startswith("--policy.path=")] + ([f"--policy.path={','.join(paths)}"] if paths else [])
-    return draccus.parse(EvalConfig, args=argv), explicit_flags(argv)
+    return draccus.parse(EvalConfig, args=argv)
 
 
 def run_cli(argv: list[str]) -> dict:
     """deform-eval with these arguments; returns the results (what results.json holds)."""
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    args, flags = parse_args(list(argv))
-    results = run(args, flags)
+    args = parse_args(list(argv))
+    results = run(args)
     print(report.results_table(results))
     print(f"wrote {Path(args.output_dir).resolve()}/results.{{json,md,png}} and rollouts.rrd "
           f"({results['wall_time_s']:.0f} s); open the recording with: rerun {Path(args.output_dir) / 'rollouts.rrd'}")

@@ -1,64 +1,31 @@
-"""Simulator plumbing shared by deform-eval and the lerobot-eval env: configs from files, and
-executing grips while recording what each one did."""
+"""Executing grips in the simulator and scoring the result, as two separate steps.
+
+``GripExecutor`` runs grips and records what each did (images, particles, fingers): it knows
+nothing about goals. ``score`` compares a recorded rollout with a goal afterwards. deform-eval,
+the lerobot-eval env and any planner that needs the true simulator (an oracle) share both.
+"""
 
 from __future__ import annotations
 
-import dataclasses
-import json
-import typing
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
 from eval.metrics import chamfer_both, image_mse
 
 
-def config_from_dict(cls, data: dict, where: str):
-    """Rebuild a (nested) config dataclass from its asdict() form; unknown keys are an error."""
-    hints = typing.get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - names)
-    if unknown:
-        raise ValueError(f"{where}: unknown {cls.__name__} field(s) {unknown}; known: {sorted(names)}")
-    kwargs = {}
-    for key, value in data.items():
-        hint = hints.get(key)
-        if dataclasses.is_dataclass(hint) and isinstance(value, dict):
-            value = config_from_dict(hint, value, f"{where}.{key}")
-        elif isinstance(value, list):
-            value = tuple(value)  # JSON turned the tuple ranges into lists
-        kwargs[key] = value
-    return cls(**kwargs)
-
-
-def read_dataset_sim_json(root: str | Path) -> dict | None:
-    """The export's simulator parameters, `<root>/meta/deform_sim.json`, or None if absent.
-    Returns {"sim": {...}, "grip": {...}, "render": {...}} (whichever the file holds)."""
-    path = Path(root) / "meta" / "deform_sim.json"
-    if not path.is_file():
-        return None
-    data = json.loads(path.read_text())
-    data = data.get("export", data)  # deform-export writes {"export": ExportConfig.fingerprint(), ...}
-    if not any(k in data for k in ("sim", "grip", "render")):
-        data = {"sim": data}  # a bare SimConfig dict
-    return {k: data[k] for k in ("sim", "grip", "render") if k in data} | {"_path": str(path)}
-
-
 @dataclass
 class GripRecord:
-    action: np.ndarray  # (4,)
+    action: np.ndarray  # (4,) float64, as executed (clipped to the workspace)
     image: np.ndarray  # out_size^2 x 3 uint8, after the grip
     particles: np.ndarray  # (N, 3) after the grip
     fingers: tuple  # finger_cylinders() at the most closed step
-    metrics: dict  # chamfer_sq, chamfer_l2, image_mse against the goal, after the grip
 
 
 @dataclass
 class Rollout:
     start_image: np.ndarray
     start_particles: np.ndarray
-    start_metrics: dict
     grips: list[GripRecord] = field(default_factory=list)
 
     @property
@@ -66,33 +33,46 @@ class Rollout:
         return self.grips[-1].image if self.grips else self.start_image
 
     @property
-    def final_metrics(self) -> dict:
-        return self.grips[-1].metrics if self.grips else self.start_metrics
+    def states(self) -> list[tuple[np.ndarray, np.ndarray]]:
+        """(image, particles) before the first grip and after each grip."""
+        return [(self.start_image, self.start_particles)] + [(g.image, g.particles) for g in self.grips]
 
 
-def observe(sim, out_size: int) -> tuple[np.ndarray, np.ndarray]:
-    from deform_dataset.render import downsample
+class GripExecutor:
+    """The simulator seen as: reset, then execute grips one at a time, observing after each."""
 
-    return downsample(sim.render(), out_size), sim.particles()
+    def __init__(self, sim, out_size: int):
+        self.sim, self.out_size = sim, out_size
 
+    def observe(self) -> tuple[np.ndarray, np.ndarray]:
+        from deform_dataset.render import downsample
 
-def goal_metrics(image, particles, goal) -> dict:
-    return chamfer_both(particles, goal.particles) | {"image_mse": image_mse(image, goal.image_224)}
+        return downsample(self.sim.render(), self.out_size), self.sim.particles()
 
+    def start(self) -> Rollout:
+        self.sim.reset()
+        return Rollout(*self.observe())
 
-def execute_grip(sim, action, goal, out_size: int, where: str) -> GripRecord:
-    """One grip in the simulator; the fingers are captured at the end of the closing phase."""
-    closed = {}
-    close_steps = sim.grip_cfg.close_steps
+    def grip(self, rollout: Rollout, action, where: str) -> GripRecord:
+        """One grip; the fingers are captured at the end of the closing phase."""
+        closed = {}
+        close_steps = self.sim.grip_cfg.close_steps
 
-    def on_step(step: int) -> None:
-        if step == close_steps - 1:
-            closed["fingers"] = sim.finger_cylinders()
+        def on_step(step: int) -> None:
+            if step == close_steps - 1:
+                closed["fingers"] = self.sim.finger_cylinders()
 
-    action = clip_to_workspace(action, sim.grip_cfg)
-    sim.grip(action, on_step=on_step, where=where)
-    image, particles = observe(sim, out_size)
-    return GripRecord(action, image, particles, closed.get("fingers"), goal_metrics(image, particles, goal))
+        action = clip_to_workspace(action, self.sim.grip_cfg)
+        self.sim.grip(action, on_step=on_step, where=where)
+        record = GripRecord(action, *self.observe(), closed.get("fingers"))
+        rollout.grips.append(record)
+        return record
+
+    def run(self, actions, where: str) -> Rollout:
+        ro = self.start()
+        for j, a in enumerate(actions):
+            self.grip(ro, a, where=f"{where}, grip {j + 1}")
+        return ro
 
 
 def clip_to_workspace(action, grip_cfg) -> np.ndarray:
@@ -106,7 +86,11 @@ def clip_to_workspace(action, grip_cfg) -> np.ndarray:
     return np.clip(a, lo, hi)
 
 
-def start_rollout(sim, goal, out_size: int) -> Rollout:
-    sim.reset()
-    image, particles = observe(sim, out_size)
-    return Rollout(image, particles, goal_metrics(image, particles, goal))
+def state_metrics(image, particles, goal) -> dict:
+    """chamfer_sq, chamfer_l2 (particles) and image_mse of one state against a goal."""
+    return chamfer_both(particles, goal.particles) | {"image_mse": image_mse(image, goal.image_224)}
+
+
+def score(rollout: Rollout, goal) -> list[dict]:
+    """Metrics against the goal before the first grip and after each grip (the last is the result)."""
+    return [state_metrics(image, particles, goal) for image, particles in rollout.states]

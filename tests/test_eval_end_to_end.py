@@ -2,6 +2,7 @@
 untrained tiny checkpoint with CEM 4 x 2; and the clear errors on bad input."""
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -39,7 +40,8 @@ def test_results_json(open_loop, artefacts):
     out, _ = open_loop
     r = json.loads((out / "results.json").read_text())
     assert list(r["methods"]) == METHODS
-    assert r["config"]["sim"]["n_particles"] == 1000 and r["config"]["settings_source"] == "goal set"
+    # the simulator the checkpoint carries (its training data's), not the goal set's or the defaults
+    assert r["config"]["sim"]["n_particles"] == 1000 and r["config"]["settings_source"].endswith("pretrained_model/deform_sim.json")
     assert r["goal_set"]["seeds"] == [1_000_000, 1_000_001] and r["goal_set"]["num_grips"] == [2, 2]
     for name, m in r["methods"].items():
         assert len(m["per_goal"]) == 2
@@ -117,9 +119,12 @@ def test_method_names_for_several_checkpoints():
 
 def test_several_policy_path_flags_are_joined():
     from eval.evaluate import parse_args, split_policy_paths
+    from eval.settings import given
 
-    args, flags = parse_args(["--policy.path=a", "--policy.path=b,c", "--sim.n_particles=7"])
-    assert split_policy_paths(args) == ["a", "b", "c"] and args.sim.n_particles == 7 and "sim.n_particles" in flags
+    args = parse_args(["--policy.path=a", "--policy.path=b,c", "--sim.n_particles=7", "--sim.material.density=0"])
+    assert split_policy_paths(args) == ["a", "b", "c"]
+    assert given(args.sim) == {"n_particles": 7, "material": {"density": 0.0}}  # a given 0 is not "unset"
+    assert given(args.grip) == {} and given(args.render) == {}
 
 
 # ---- bad input ------------------------------------------------------------------------------
@@ -138,10 +143,9 @@ def test_cost_pool_override_is_checked(tmp_path, artefacts):
 
 
 def test_goal_set_with_other_particle_count(tmp_path, artefacts):
-    _, goals, ckpt = artefacts
+    _, goals, _ = artefacts  # baselines only (with a checkpoint the flag contradicts it first)
     with pytest.raises(ValueError, match=r"sim.n_particles: goal set has 1000, evaluation has 2000"):
-        main([f"--policy.path={ckpt}", f"--goals.path={goals}", f"--output_dir={tmp_path / 'o'}",
-              "--sim.n_particles=2000"])
+        main([f"--goals.path={goals}", f"--output_dir={tmp_path / 'o'}", "--sim.n_particles=2000"])
 
 
 def test_goal_flags_contradicting_the_goal_set(tmp_path, artefacts):
@@ -151,29 +155,97 @@ def test_goal_flags_contradicting_the_goal_set(tmp_path, artefacts):
 
 
 def test_policy_trained_on_other_image_size(tmp_path, artefacts):
-    _, goals, _ = artefacts
+    import shutil
+
+    _, goals, ckpt = artefacts
     ckpt112 = make_tiny_checkpoint(tmp_path / "run112", image_size=112)
+    shutil.copy(ckpt / "deform_sim.json", ckpt112)  # a hand-assembled checkpoint: the 224 px simulator
     with pytest.raises(ValueError, match=r"trained on 112px images .* renders 224px"):
         main([f"--policy.path={ckpt112}", f"--goals.path={goals}", f"--output_dir={tmp_path / 'o'}"])
 
 
-def test_flag_contradicting_training_dataset(tmp_path, artefacts):
+def test_flag_contradicting_the_checkpoints_simulator(tmp_path, artefacts):
     _, goals, ckpt = artefacts
+    with pytest.raises(ValueError, match=r"--sim.grid_size=48 contradicts the checkpoint's training simulator "
+                                         r"\(.*deform_sim.json: sim.grid_size=32\)"):
+        main([f"--policy.path={ckpt}", f"--goals.path={goals}", f"--output_dir={tmp_path / 'o'}", "--sim.grid_size=48"])
+
+
+def test_checkpoint_without_its_simulator_is_refused(tmp_path, artefacts):
+    """No fallback to other settings (it used to evaluate 10k particles for a model trained on 1k)."""
     import shutil
 
+    _, goals, ckpt = artefacts
     ck = tmp_path / "ck" / "pretrained_model"
     shutil.copytree(ckpt, ck)
-    root = tmp_path / "dataset"
-    (root / "meta").mkdir(parents=True)
-    (root / "meta" / "deform_sim.json").write_text(json.dumps(
-        {"export": {"sim": {"n_particles": 1000, "grid_size": 32}, "grip": {}, "render": {}}}))
-    (ck / "train_config.json").write_text(json.dumps({"dataset": {"root": str(root)}}))
-    with pytest.raises(ValueError, match=r"--sim.grid_size=48 contradicts the training dataset"):
-        main([f"--policy.path={ck}", f"--goals.path={goals}", f"--output_dir={tmp_path / 'o'}", "--sim.grid_size=48"])
+    (ck / "deform_sim.json").unlink()
+    with pytest.raises(FileNotFoundError, match=r"deform_sim.json: missing, so the simulator this policy was trained in"):
+        main([f"--policy.path={ck}", f"--goals.path={goals}", f"--output_dir={tmp_path / 'o'}"])
 
 
-def test_console_script_reports_missing_checkpoint(tmp_path):
-    exe = Path(sys.executable).with_name("deform-eval")
-    proc = subprocess.run([str(exe), f"--policy.path={tmp_path / 'missing'}", f"--output_dir={tmp_path / 'o'}",
-                           *TINY_SIM_FLAGS], capture_output=True, text=True, timeout=120)
-    assert proc.returncode != 0 and "no checkpoint there" in proc.stderr
+@pytest.mark.parametrize("flag, message", [
+    ("--plan.samples=0", r"--plan.samples=0: expected >= 1"),  # used to mean "unset" (a falsy `or`)
+    ("--plan.iterations=-1", r"--plan.iterations=-1: expected >= 1"),
+    ("--plan.horizon=0", r"--plan.horizon=0: expected >= 1"),
+    ("--random.draws=0", r"--random.draws=0: expected >= 1"),
+    ("--sim.n_particles=0", r"sim.n_particles=0: expected a positive particle count"),
+    ("--render.view_size=0", r"render.view_size=0.0: expected > 0"),
+])
+def test_numeric_overrides_are_range_checked(tmp_path, artefacts, flag, message):
+    _, goals, _ = artefacts  # baselines only: a checkpoint would refuse the sim flags as contradictions
+    with pytest.raises(ValueError, match=message):
+        main([f"--goals.path={goals}", f"--output_dir={tmp_path / 'o'}", flag])
+    assert not (tmp_path / "o").exists()
+
+
+def test_baselines_only_says_so(tmp_path, artefacts, caplog):
+    _, goals, _ = artefacts
+    (tmp_path / "o").mkdir()
+    (tmp_path / "o" / "results.json").write_text("{}")  # stops the run right after the notice
+    with pytest.raises(FileExistsError), caplog.at_level("WARNING"):
+        main([f"--goals.path={goals}", f"--output_dir={tmp_path / 'o'}"])
+    assert "no --policy.path given: evaluating the baselines only" in caplog.text
+
+
+def test_earlier_results_are_not_replaced(open_loop, artefacts):
+    """Reusing the goal set into the same --output_dir (deform-eval's own advice) must not silently
+    replace results.json; a stale rollouts.partial.rrd of an interrupted run counts as earlier results."""
+    out, _ = open_loop
+    _, goals, ckpt = artefacts
+    before = (out / "results.json").read_bytes()
+    with pytest.raises(FileExistsError, match=r"holds an earlier evaluation \(results.json, .*pass --overwrite=true"):
+        main([f"--policy.path={ckpt}", f"--goals.path={goals}", f"--output_dir={out}"])
+    assert (out / "results.json").read_bytes() == before
+    partial = out.parent / "interrupted"
+    partial.mkdir()
+    (partial / "rollouts.partial.rrd").write_bytes(b"")
+    with pytest.raises(FileExistsError, match=r"rollouts.partial.rrd"):
+        main([f"--policy.path={ckpt}", f"--goals.path={goals}", f"--output_dir={partial}"])
+
+
+def test_overwrite_removes_the_earlier_run_before_starting(tmp_path, artefacts):
+    _, goals, ckpt = artefacts
+    out = tmp_path / "o"
+    out.mkdir()
+    for name in ("results.json", "results.md", "rollouts.rrd"):
+        (out / name).write_text("old run")
+    with pytest.raises(ValueError, match="contradicts"):  # fails before any work: nothing removed yet
+        main([f"--policy.path={ckpt}", f"--goals.path={goals}", f"--output_dir={out}", "--overwrite=true",
+              "--sim.grid_size=48"])
+    assert (out / "results.json").read_text() == "old run"
+    r = main([f"--policy.path={ckpt}", f"--goals.path={goals}", f"--output_dir={out}", "--overwrite=true",
+              "--baselines=false", "--plan.horizon=1", "--update_cards=false"])
+    assert list(r["methods"]) == ["deform_wm[learned]"]
+    assert json.loads((out / "results.json").read_text())["methods"].keys() == r["methods"].keys()
+    assert (out / "rollouts.rrd").read_bytes()[:4] != b"old " and not (out / "rollouts.partial.rrd").exists()
+
+
+def test_read_only_checkpoint_fails_before_the_work(tmp_path, artefacts, monkeypatch):
+    """--update_cards writes into the checkpoint: a read-only one must fail before the work, not after.
+    (os.access is patched: the tests may run as root, who can write anywhere.)"""
+    _, goals, ckpt = artefacts
+    real_access = os.access
+    monkeypatch.setattr(os, "access", lambda p, mode: False if Path(p) == ckpt else real_access(p, mode))
+    with pytest.raises(PermissionError, match=r"README.md: not writable.*--update_cards=false"):
+        main([f"--policy.path={ckpt}", f"--goals.path={goals}", f"--output_dir={tmp_path / 'o'}"])
+    assert not (tmp_path / "o").exists()

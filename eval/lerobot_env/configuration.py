@@ -21,7 +21,7 @@ class DeformGripEnvConfig(EnvConfig):
     goals_num: int = 5
     goals_min_grips: int = 4
     goals_max_grips: int = 6
-    dataset_root: str | None = None  # read simulator settings from <root>/meta/deform_sim.json
+    settings_path: str | None = None  # a checkpoint (its deform_sim.json) or a dataset root: the simulator settings
     n_particles: int | None = None  # simulator overrides (None: from the goal set / dataset / defaults)
     grid_size: int | None = None
     success_threshold: float = DEFAULT_SUCCESS_THRESHOLD  # mean-L2 Chamfer, metres
@@ -57,7 +57,7 @@ class DeformGripEnvConfig(EnvConfig):
     def gym_kwargs(self) -> dict:
         return {
             "goals_path": self.goals_path,
-            "dataset_root": self.dataset_root,
+            "settings_path": self.settings_path,
             "sim_overrides": {"n_particles": self.n_particles, "grid_size": self.grid_size},
             "goals_num": self.goals_num,
             "goals_min_grips": self.goals_min_grips,

@@ -16,33 +16,25 @@ DEFAULT_SUCCESS_THRESHOLD = 0.015
 class DeformGripEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 1}
 
-    def __init__(self, goals_path: str | None = None, dataset_root: str | None = None,
+    def __init__(self, goals_path: str | None = None, settings_path: str | None = None,
                  sim_overrides: dict | None = None, goals_num: int = 5, goals_min_grips: int = 4,
                  goals_max_grips: int = 6, success_threshold: float = DEFAULT_SUCCESS_THRESHOLD,
                  max_episode_steps: int = 3, render_mode: str = "rgb_array"):
-        from deform_dataset.config import GripConfig, RenderConfig, SimConfig
-
         from eval.goals import GoalSet
-        from eval.rollout import config_from_dict, read_dataset_sim_json
+        from eval.settings import load_settings
+        from policies.deform_wm.simulator_meta import read_simulator_meta
 
         self.goal_set = GoalSet.load(goals_path) if goals_path else None
-        if dataset_root:
-            meta = read_dataset_sim_json(dataset_root)
+        metas = []
+        if settings_path:
+            meta = read_simulator_meta(settings_path)
             if meta is None:
-                raise FileNotFoundError(f"env.dataset_root={dataset_root}: no meta/deform_sim.json there")
-            base = meta
-        elif self.goal_set is not None:
-            base = {"sim": self.goal_set.sim, "grip": self.goal_set.grip, "render": self.goal_set.render}
-        else:
-            base = {}
-        self.sim_cfg = config_from_dict(SimConfig, base.get("sim", {}), "sim")
-        self.grip_cfg = config_from_dict(GripConfig, base.get("grip", {}), "grip")
-        self.render_cfg = config_from_dict(RenderConfig, base.get("render", {}), "render")
-        for key, value in (sim_overrides or {}).items():
-            if value is not None:
-                setattr(self.sim_cfg, key, value)
-        if self.goal_set is not None:
-            self.goal_set.check_compatible(self.sim_cfg, self.grip_cfg, self.render_cfg, str(goals_path))
+                raise FileNotFoundError(f"env.settings_path={settings_path}: no deform_sim.json there "
+                                        f"(expected a checkpoint folder or a dataset root)")
+            metas = [meta]
+        given = {k: v for k, v in (sim_overrides or {}).items() if v is not None}
+        settings = load_settings(metas, self.goal_set, str(goals_path), {"sim": given}, flag="--env.")
+        self.sim_cfg, self.grip_cfg, self.render_cfg = settings.sim, settings.grip, settings.render
         self.goal_spec = (goals_num, goals_min_grips, goals_max_grips)
         self.success_threshold = float(success_threshold)
         self._max_episode_steps = int(max_episode_steps)
@@ -69,8 +61,10 @@ class DeformGripEnv(gym.Env):
         from deform_dataset.sim import PlasticineSim
 
         from eval.goals import make_goal_set
+        from eval.rollout import GripExecutor
 
         self.sim = PlasticineSim(self.sim_cfg, self.grip_cfg, self.render_cfg)
+        self.executor = GripExecutor(self.sim, self.render_cfg.out_size)
         if self.goal_set is None:  # no saved set: make the default held-out goals once
             n, lo, hi = self.goal_spec
             self.goal_set = make_goal_set(self.sim, self.sim_cfg, self.grip_cfg, self.render_cfg, n, lo, hi)
@@ -81,27 +75,30 @@ class DeformGripEnv(gym.Env):
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
-        from eval.rollout import start_rollout
-
         self._ensure_sim()
         # Episode seed -> goal: lerobot-eval seeds episode i with start_seed + i, so consecutive
         # episodes walk through the goal set.
         k = (seed if seed is not None else int(self.np_random.integers(1 << 30))) % len(self.goal_set)
         self.goal = self.goal_set.goals[k]
-        ro = start_rollout(self.sim, self.goal, self.render_cfg.out_size)
-        self._image, self._steps = ro.start_image, 0
-        return self._obs(), {"goal_index": k, "is_success": False, **ro.start_metrics}
+        self._rollout = self.executor.start()
+        self._image, self._steps = self._rollout.start_image, 0
+        return self._obs(), {"goal_index": k, "is_success": False, **self._metrics()}
 
     def step(self, action):
-        from eval.rollout import execute_grip
-
-        rec = execute_grip(self.sim, action, self.goal, self.render_cfg.out_size,
-                           where=f"lerobot env, goal {self.goal.index}, grip {self._steps + 1}")
+        rec = self.executor.grip(self._rollout, action,
+                                 where=f"lerobot env, goal {self.goal.index}, grip {self._steps + 1}")
         self._image, self._steps = rec.image, self._steps + 1
-        success = rec.metrics["chamfer_l2"] < self.success_threshold
+        metrics = self._metrics()
+        success = metrics["chamfer_l2"] < self.success_threshold
         truncated = self._steps >= self._max_episode_steps and not success
-        info = {"is_success": bool(success), "goal_index": self.goal.index, **rec.metrics}
-        return self._obs(), -float(rec.metrics["chamfer_l2"]), bool(success), bool(truncated), info
+        info = {"is_success": bool(success), "goal_index": self.goal.index, **metrics}
+        return self._obs(), -float(metrics["chamfer_l2"]), bool(success), bool(truncated), info
+
+    def _metrics(self) -> dict:
+        from eval.rollout import state_metrics
+
+        image, particles = self._rollout.states[-1]
+        return state_metrics(image, particles, self.goal)
 
     def render(self) -> np.ndarray:
         """Current top-down image beside the goal image (what lerobot-eval writes into its videos)."""
