@@ -18,7 +18,7 @@ $BIN/deform-export --root="$OUT/dataset" --repo_id=local/demo_grips --episodes=2
 echo "== 2/3 deform-train: a small learned-embedding world model"
 rm -rf "$OUT/train"
 $BIN/deform-train --dataset.repo_id=local/demo_grips --dataset.root="$OUT/dataset" \
-  --output_dir="$OUT/train" --epochs=30 --batch_size=8 --log_freq=20 --save_freq=100000 \
+  --output_dir="$OUT/train" --epochs=30 --batch_size=8 --log_freq=20 \
   --policy.depth=3 --policy.width=192 --policy.n_heads=3 --policy.mlp_dim=768 \
   --policy.encoder_input_size=112 --policy.cem_iterations=10 --seed=0
 

@@ -1,8 +1,5 @@
 """CEM planner: finds known optima, respects bounds, batches goals; the policy's plan API."""
 
-import sys
-from pathlib import Path
-
 import numpy as np
 import pytest
 import torch
@@ -89,6 +86,23 @@ def test_microbatching_does_not_change_costs():
     pb, ib = b.plan(cur, goal)
     np.testing.assert_allclose(ia["cem_costs"], ib["cem_costs"], rtol=1e-4, atol=1e-6)
     np.testing.assert_allclose(pa, pb, atol=1e-5)
+
+
+def test_select_action_and_plan_agree_from_a_fresh_episode(policy):
+    """deform-eval plans with plan(), lerobot-eval with select_action (history, warm start): from the
+    same state, a fresh episode, both must give the same grips."""
+    rng = np.random.default_rng(2)
+    cur, goal = (rng.integers(0, 255, size=(2, 224, 224, 3), dtype=np.uint8) for _ in range(2))
+    actions, _ = policy.plan(cur, goal)
+
+    def as_batch(images):  # what lerobot-eval hands the policy: float (B, 3, H, W) in [0, 1]
+        return torch.from_numpy(images).permute(0, 3, 1, 2).float() / 255
+
+    batch = {"observation.images.top": as_batch(cur), "observation.images.goal": as_batch(goal)}
+    policy.reset()
+    torch.testing.assert_close(policy.predict_action_chunk(batch), torch.from_numpy(actions), rtol=0, atol=0)
+    torch.testing.assert_close(policy.select_action(batch), torch.from_numpy(actions[:, 0]), rtol=0, atol=0)
+    policy.reset()
 
 
 def test_select_action_history_warm_start_and_reset(policy):

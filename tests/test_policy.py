@@ -1,12 +1,12 @@
 """deform_wm policy: registration, save/load, shapes, the frame-causal mask, DINOv2 loading."""
 
-import sys
+import shutil
 from pathlib import Path
 
 import pytest
 import torch
 
-from tests.wm_fixtures import tiny_config
+from tests.wm_fixtures import IMAGE_KEY, REPO_ID, tiny_config, tiny_grip_dataset  # noqa: F401
 
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.policies.factory import get_policy_class, make_pre_post_processors
@@ -31,7 +31,11 @@ def test_registered_and_resolved_by_lerobot():
     assert get_policy_class("deform_wm") is DeformWMPolicy
     cfg = tiny_config()
     pre, post = make_pre_post_processors(cfg)  # resolved through processor_deform_wm by name
-    assert pre is not None and post is not None
+    # IDENTITY everywhere: the policy scales pixels and actions itself, so nothing may change here
+    image, action = torch.rand(2, 3, 224, 224), torch.tensor([[0.01, -0.02, 0.05, 0.3], [0.0, 0.0, 0.1, -1.0]])
+    out = pre({"observation.images.top": image, "action": action})
+    assert torch.equal(out["observation.images.top"].cpu(), image) and torch.equal(out["action"].cpu(), action)
+    assert torch.equal(post(action).cpu(), action)
     assert cfg.observation_delta_indices == [-2, -1, 0, 1] and cfg.action_delta_indices == [-2, -1, 0]
 
 
@@ -245,3 +249,93 @@ def test_dinov2_matches_timm_reference_implementation():
         ours, theirs = enc(x), ref.forward_features(enc.prep(x))[:, 1:]
     torch.testing.assert_close(ours, theirs, atol=1e-4, rtol=1e-4)
     assert theirs.std() > 0.1
+
+
+# ---- the dataset -> policy contract ----------------------------------------------------------------
+def _policy_from_dataset(root, **overrides):
+    from lerobot.datasets import LeRobotDatasetMetadata
+    from lerobot.policies.factory import make_policy
+
+    cfg = tiny_config(**({"camera_view_size": None, "input_features": {}} | overrides))  # as lerobot-train starts
+    return make_policy(cfg, ds_meta=LeRobotDatasetMetadata(REPO_ID, root=root))
+
+
+def test_camera_geometry_and_simulator_come_from_the_dataset(tiny_grip_dataset, tmp_path):
+    import json
+
+    root, _ = tiny_grip_dataset
+    meta = json.loads((root / "meta" / "deform_sim.json").read_text())
+    meta["camera"]["view_size"] = 0.4  # a dataset exported with another --render.view_size
+    data = tmp_path / "ds"
+    shutil.copytree(root, data)
+    (data / "meta" / "deform_sim.json").write_text(json.dumps(meta))
+    policy = _policy_from_dataset(data)
+    assert policy.config.camera_view_size == 0.4
+    assert policy.patch_xy.abs().max().item() == pytest.approx(0.4 / 2 * (1 - 1 / 4))  # outermost of 4 patch centres
+    policy.save_pretrained(tmp_path / "ckpt")
+    assert json.loads((tmp_path / "ckpt" / "config.json").read_text())["camera_view_size"] == 0.4
+    carried = json.loads((tmp_path / "ckpt" / "deform_sim.json").read_text())
+    assert carried["sim"] == meta["export"]["sim"] and carried["camera"]["view_size"] == 0.4
+    loaded = DeformWMPolicy.from_pretrained(tmp_path / "ckpt")
+    assert loaded.config.camera_view_size == 0.4 and loaded.simulator_meta["grip"] == meta["export"]["grip"]
+    torch.testing.assert_close(loaded.patch_xy, policy.patch_xy)
+
+
+def test_missing_or_contradicting_geometry_is_an_error(tiny_grip_dataset, tmp_path):
+    root, _ = tiny_grip_dataset
+    data = tmp_path / "ds"
+    shutil.copytree(root, data)
+    with pytest.raises(ValueError, match=r"--policy.camera_view_size=0.3 contradicts .*deform_sim.json \(camera.view_size=0.5\)"):
+        _policy_from_dataset(data, camera_view_size=0.3)
+    (data / "meta" / "deform_sim.json").unlink()
+    with pytest.raises(ValueError, match=r"ds: no meta/deform_sim.json .* pass --policy.camera_view_size=M"):
+        _policy_from_dataset(data)
+    assert _policy_from_dataset(data, camera_view_size=0.5).simulator_meta is None  # the flag is enough
+
+
+BLOCKED_IMPORTS = """
+import sys
+import traceback
+from importlib.abc import MetaPathFinder
+
+class Block(MetaPathFinder):
+    # lerobot.policies itself imports cv2 (its groot processor): only that import may pass.
+    def find_spec(self, name, path=None, target=None):
+        top = name.split(".")[0]
+        by_lerobot = any("/lerobot/" in f.filename for f in traceback.extract_stack()[:-1])
+        if top in ("taichi", "deform_dataset") or (top == "cv2" and not by_lerobot):
+            raise ImportError(f"{name} is blocked: the policy must not need it")
+
+sys.meta_path.insert(0, Block())
+import torch
+from lerobot.datasets import LeRobotDataset, LeRobotDatasetMetadata
+from lerobot.policies.factory import make_policy
+from policies.deform_wm.configuration_deform_wm import DeformWMConfig
+
+root = sys.argv[1]
+cfg = DeformWMConfig(device="cpu", encoder_input_size=56, latent_dim=32, width=32, depth=1, n_heads=2, mlp_dim=64,
+                     action_embed_hidden=16, cem_samples=4, cem_iterations=2, cem_elites=2, horizon=2)
+policy = make_policy(cfg, ds_meta=LeRobotDatasetMetadata("local/wm_tiny", root=root))
+ds = LeRobotDataset("local/wm_tiny", root=root, video_backend="pyav",
+                    delta_timestamps={"observation.images.top": [-2.0, -1.0, 0.0, 1.0], "action": [-2.0, -1.0, 0.0]})
+batch = {k: v for k, v in torch.utils.data.default_collate([ds[1], ds[2]]).items()}
+loss, _ = policy.forward(batch)
+loss.backward()
+torch.optim.AdamW(policy.parameters(), lr=1e-3).step()
+actions, info = policy.eval().plan(batch["observation.images.top"][:, 0], batch["observation.images.top"][:, -1])
+assert actions.shape == (2, 2, 4), actions.shape
+print("ok", policy.config.camera_view_size, [m for m in sys.modules if m.split(".")[0] in ("taichi", "deform_dataset")])
+"""
+
+
+def test_policy_trains_and_plans_without_the_simulator_packages(tiny_grip_dataset):
+    import os
+    import subprocess
+    import sys
+
+    root, _ = tiny_grip_dataset
+    repo = Path(__file__).resolve().parents[1]
+    proc = subprocess.run([sys.executable, "-c", BLOCKED_IMPORTS, str(root)], capture_output=True, text=True,
+                          timeout=300, cwd=repo, env={**os.environ, "PYTHONPATH": str(repo), "HF_HUB_OFFLINE": "1"})
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert proc.stdout.strip().splitlines()[-1] == "ok 0.5 []"

@@ -78,8 +78,14 @@ def test_real_lerobot_train_then_from_pretrained_select_action(tiny_real_export,
          "--wandb.enable=false", *TINY_FLAGS], cwd=REPO)
     ckpt = out / "checkpoints" / "last" / "pretrained_model"
     assert (ckpt / "model.safetensors").is_file() and (ckpt / "config.json").is_file()
+    # plain lerobot-train: the camera geometry came from the dataset's meta, and the checkpoint carries its simulator
+    assert json.loads((ckpt / "config.json").read_text())["camera_view_size"] == 0.5
+    exported = json.loads((root / "meta" / "deform_sim.json").read_text())
+    carried = json.loads((ckpt / "deform_sim.json").read_text())
+    assert {k: carried[k] for k in ("sim", "grip", "render")} == {k: exported["export"][k] for k in ("sim", "grip", "render")}
+    assert carried["camera"] == exported["camera"]
     policy = DeformWMPolicy.from_pretrained(ckpt)
-    assert policy.config.depth == 1 and policy.config.width == 32
+    assert policy.config.depth == 1 and policy.config.width == 32 and policy.simulator_meta["sim"]["n_particles"] == 1000
     from lerobot.datasets import LeRobotDatasetMetadata
 
     stats = LeRobotDatasetMetadata(repo_id, root=root).stats["action"]
@@ -103,8 +109,10 @@ def test_deform_train_writes_curves_and_card(tiny_real_export, tmp_path):
          *TINY_FLAGS], cwd=tmp_path)  # cwd outside the repo: the console script must find everything
     curves = json.loads((out / "curves.json").read_text())
     assert curves["steps_per_epoch"] == 3  # train split: 3 episodes x 3 frames = 9 frames, batch 4
-    assert [p["epoch"] for p in curves["train"]] == [1.0, 2.0]
-    assert [p["epoch"] for p in curves["val"]] == [0.0, 1.0, 2.0]
+    # one checkpoint per epoch, the curves computed from them after training (epoch 0: the initial policy)
+    assert sorted(p.name for p in (out / "checkpoints").iterdir() if p.name != "last") == ["000003", "000006"]
+    assert [p["epoch"] for p in curves["train"]] == [p["epoch"] for p in curves["val"]] == [0.0, 1.0, 2.0]
+    assert curves["train"][0]["mse"] != curves["train"][-1]["mse"]  # the points come from different weights
     assert all(np.isfinite(p["mse"]) for p in curves["train"] + curves["val"])
     assert all(p["copy_mse"] > 0 for p in curves["val"])  # the no-change baseline, in the same latents
     assert (out / "loss_curves.png").stat().st_size > 1000

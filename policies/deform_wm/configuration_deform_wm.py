@@ -30,6 +30,8 @@ CEM_COSTS = ("final", "sum")
 @PreTrainedConfig.register_subclass("deform_wm")
 @dataclass
 class DeformWMConfig(PreTrainedConfig):
+    push_to_hub: bool = False  # LeRobot's default is True (and then demands a repo_id); opt in instead
+
     # --- data keys and windows -------------------------------------------------------
     image_key: str = "observation.images.top"
     goal_key: str = "observation.images.goal"  # goal image at inference (select_action)

@@ -392,7 +392,6 @@ class DeformWMPolicy(PreTrainedPolicy):
         if remember:
             self._z_history.clear()
             self._z_history.extend(zs)
-            self._last_info = info
             shift = cfg.n_action_steps  # warm start: drop the grips about to run, pad with the centre
             self._warm_mean = torch.cat([info["mean"][:, shift:], info["mean"].new_zeros(b, shift, plan.shape[-1])], 1)
         return plan

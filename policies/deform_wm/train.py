@@ -1,63 +1,58 @@
 """deform-train: lerobot-train for the deform_wm policy, plus loss curves and a model card.
 
-It IS lerobot-train (same draccus TrainPipelineConfig, flags and checkpoint layout; it calls
-``lerobot.scripts.lerobot_train.train``) with these conveniences:
-- the policy is registered by import: no ``--policy.discover_packages_path`` needed;
-- defaults unless given: ``--policy.type=deform_wm``, ``--policy.device=cpu`` without CUDA,
-  ``--policy.push_to_hub=false``, ``--wandb.enable=false``, ``--num_workers=0`` (spawned
-  workers oversubscribe 2 cores: 5 s/step vs 1.3 s/step measured),
-  ``--dataset.episodes`` = the ``train`` split of meta/info.json;
-- ``--epochs=N`` (default 10 when neither --epochs nor --steps is given) sets
-  ``--steps = N * ceil(train_frames / batch_size)``; lerobot itself counts steps only;
-- a hook around lerobot's ``update_policy`` records the teacher-forced train MSE of every
-  step and evaluates the MSE on the ``val`` split before training and after every epoch
-  (``--val_every=STEPS`` to change), so no per-epoch checkpoint has to be stored;
-- writes ``OUTPUT_DIR/curves.json`` and ``OUTPUT_DIR/loss_curves.png`` (train/val MSE per
-  epoch, the paper's Figures 2-3) and ``checkpoints/last/pretrained_model/README.md`` from
-  ``cards/model_card.md`` (its ``{{evaluation}}`` placeholder is left for deform-eval).
-A resumed run (``--config_path=.../train_config.json --resume=true``) extends curves.json.
+A thin layer over LeRobot's public configuration and entry point: it parses a
+``TrainPipelineConfig`` subclass with LeRobot's own parser (same flags, ``--policy.path``,
+``--config_path`` and plugins), turns it back into a plain ``TrainPipelineConfig`` and calls
+``lerobot.scripts.lerobot_train.train`` with it. So the checkpoint layout, train_config.json and
+the training loop are exactly lerobot-train's. Before training (``prepare``):
+- defaults: ``--policy.type=deform_wm``, ``--num_workers=0`` (spawned workers oversubscribe
+  2 cores: 5 s/step vs 1.3 s/step measured); the device is LeRobot's auto choice;
+- ``--dataset.episodes`` = the ``train`` split of meta/info.json unless given;
+- ``--epochs=N`` (default 10 when --steps is not given) sets ``--steps = N * ceil(train_frames / batch_size)``;
+- ``--save_freq`` defaults to one epoch: the curves are computed from those checkpoints.
+After training (``write_curves``, ``write_model_card``): the teacher-forced MSE of every saved
+checkpoint on the ``train`` and ``val`` splits (and of the "nothing changes" predictor in the same
+latents), epoch 0 being the policy initialised with the run's seed, into ``OUTPUT_DIR/curves.json``
+and ``OUTPUT_DIR/loss_curves.png`` (the paper's Figures 2-3), and
+``checkpoints/last/pretrained_model/README.md`` from ``cards/model_card.md`` (its
+``{{evaluation}}`` placeholder is left for deform-eval). A resumed run
+(``--config_path=.../train_config.json --resume=true``) adds its checkpoints to the curves.
 """
 
-from __future__ import annotations
-
+import dataclasses
 import json
 import logging
 import math
-import sys
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
 from tqdm import tqdm
 
-import policies.deform_wm  # noqa: F401  (registers the policy type)
+from lerobot.configs import parser
+from lerobot.configs.policies import PreTrainedConfig
+from lerobot.configs.train import TrainPipelineConfig
+
+from .configuration_deform_wm import DeformWMConfig
 
 CARD_TEMPLATE = Path(__file__).resolve().parents[2] / "cards" / "model_card.md"
-OWN_FLAGS = ("epochs", "val_every")
+DEFAULT_EPOCHS = 10
 
 
-def _flag(argv: list[str], name: str) -> str | None:
-    """Value of --name=V or --name V in argv (last wins), else None."""
-    value = None
-    for i, tok in enumerate(argv):
-        if tok.startswith(f"--{name}="):
-            value = tok.split("=", 1)[1]
-        elif tok == f"--{name}" and i + 1 < len(argv):
-            value = argv[i + 1]
-    return value
+@dataclass
+class DeformTrainConfig(TrainPipelineConfig):
+    """lerobot-train's configuration with deform-train's defaults, plus --epochs."""
 
+    policy: DeformWMConfig | None = field(default_factory=DeformWMConfig)
+    num_workers: int = 0
+    steps: int | None = None  # None: from --epochs
+    epochs: float | None = None  # None: DEFAULT_EPOCHS unless --steps is given
+    save_freq: int | None = None  # None: one checkpoint per epoch (the curves are computed from them)
 
-def _drop(argv: list[str], name: str) -> list[str]:
-    out, skip = [], False
-    for i, tok in enumerate(argv):
-        if skip:
-            skip = False
-        elif tok.startswith(f"--{name}="):
-            continue
-        elif tok == f"--{name}":
-            skip = i + 1 < len(argv)
-        else:
-            out.append(tok)
-    return out
+    def lerobot_config(self) -> TrainPipelineConfig:
+        """The same settings as the plain TrainPipelineConfig lerobot-train runs on (and saves)."""
+        return TrainPipelineConfig(**{f.name: getattr(self, f.name)
+                                      for f in dataclasses.fields(TrainPipelineConfig) if f.init})
 
 
 def split_episodes(root: Path, split: str) -> list[int]:
@@ -75,130 +70,117 @@ def split_episodes(root: Path, split: str) -> list[int]:
     return episodes
 
 
-def prepare_argv(argv: list[str]) -> tuple[list[str], dict]:
-    """Add deform-train's defaults to lerobot-train flags; returns (argv, run facts)."""
-    argv = list(argv)
-    facts: dict = {"epochs": None, "steps_per_epoch": None}
-    epochs = _flag(argv, "epochs")
-    val_every = _flag(argv, "val_every")
-    for name in OWN_FLAGS:
-        argv = _drop(argv, name)
-    resuming = _flag(argv, "config_path") is not None
-    if not resuming:
-        defaults = {"policy.type": "deform_wm", "policy.push_to_hub": "false", "wandb.enable": "false",
-                    "num_workers": "0"}
-        if not torch.cuda.is_available():
-            defaults["policy.device"] = "cpu"
-        if _flag(argv, "policy.path") is not None:
-            defaults.pop("policy.type")
-        argv += [f"--{k}={v}" for k, v in defaults.items() if _flag(argv, k) is None]
-    root = _flag(argv, "dataset.root")
-    facts["root"] = root
-    if root and not resuming:
-        if _flag(argv, "dataset.episodes") is None:
-            argv.append(f"--dataset.episodes=[{','.join(map(str, split_episodes(Path(root), 'train')))}]")
-        if epochs is None and _flag(argv, "steps") is None:
-            epochs = "10"
-        if epochs is not None:
-            from lerobot.datasets import LeRobotDatasetMetadata
+def steps_per_epoch(cfg: TrainPipelineConfig) -> int:
+    from lerobot.datasets import LeRobotDatasetMetadata
 
-            meta = LeRobotDatasetMetadata(_flag(argv, "dataset.repo_id") or "local/dataset", root=root)
-            episodes = json.loads(_flag(argv, "dataset.episodes"))
-            n_frames = int(sum(meta.episodes["length"][e] for e in episodes))
-            batch = int(_flag(argv, "batch_size") or 8)
-            facts["steps_per_epoch"] = math.ceil(n_frames / batch)
-            facts["epochs"] = float(epochs)
-            argv.append(f"--steps={max(1, round(float(epochs) * facts['steps_per_epoch']))}")
-    facts["val_every"] = int(val_every) if val_every else facts["steps_per_epoch"]
-    return argv, facts
+    meta = LeRobotDatasetMetadata(cfg.dataset.repo_id, root=cfg.dataset.root)
+    episodes = cfg.dataset.episodes if cfg.dataset.episodes is not None else range(meta.total_episodes)
+    return math.ceil(int(sum(meta.episodes["length"][e] for e in episodes)) / cfg.batch_size)
 
 
-class CurveRecorder:
-    """Wraps lerobot_train.update_policy / make_train_eval_datasets to log train and val MSE."""
-
-    def __init__(self, facts: dict):
-        self.facts, self.cfg, self.val_loader = facts, None, None
-        self.step, self.train_mse, self.val = 0, [], []  # val: (step, (mse, no-change mse))
-
-    def make_datasets(self, original):
-        def wrapped(cfg):
-            self.cfg = cfg
-            train_ds, eval_ds = original(cfg)
-            self._build_val(cfg, train_ds)
-            return train_ds, eval_ds
-        return wrapped
-
-    def _build_val(self, cfg, train_ds):
-        from lerobot.datasets import LeRobotDataset
-        from lerobot.datasets.factory import resolve_delta_timestamps
-
-        root = cfg.dataset.root
-        try:
-            episodes = split_episodes(Path(root), "val") if root else []
-        except KeyError:
-            episodes = []
-        if not episodes:
-            logging.warning("deform-train: no 'val' split in meta/info.json: no validation curve")
-            return
-        val_ds = LeRobotDataset(cfg.dataset.repo_id, root=root, episodes=episodes,
-                                delta_timestamps=resolve_delta_timestamps(cfg.policy, train_ds.meta),
-                                video_backend=cfg.dataset.video_backend)
-        self.val_loader = torch.utils.data.DataLoader(val_ds, batch_size=cfg.batch_size, shuffle=False,
-                                                      num_workers=0)
-
-    @torch.no_grad()
-    def validate(self, policy) -> float:
-        was_training = policy.training
-        policy.eval()
-        device = next(policy.parameters()).device
-        total, total_copy, count = 0.0, 0.0, 0
-        for batch in tqdm(self.val_loader, desc="val", leave=False):
-            batch = {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
-            _, info = policy.forward(batch)
-            n = len(batch["index"])
-            total, total_copy, count = total + info["mse"] * n, total_copy + info["copy_mse"] * n, count + n
-        policy.train(was_training)
-        return total / max(count, 1), total_copy / max(count, 1)
-
-    def update_policy(self, original):
-        def wrapped(train_metrics, policy, batch, *args, **kwargs):
-            unwrapped = getattr(policy, "module", policy)
-            if self.val_loader is not None and self.step == 0 and self._offset() == 0:  # epoch 0 (not on resume)
-                self.val.append((0, self.validate(unwrapped)))
-            out = original(train_metrics, policy, batch, *args, **kwargs)
-            self.step += 1
-            output = out[1] or {}
-            self.train_mse.append(float(output.get("mse", train_metrics.loss.val)))
-            every = self.facts.get("val_every") or 0
-            last = self.cfg is not None and self.step + self._offset() == self.cfg.steps
-            if self.val_loader is not None and ((every and self.step % every == 0) or last):
-                self.val.append((self.step, self.validate(unwrapped)))
-            return out
-        return wrapped
-
-    def _offset(self) -> int:
-        return int(self.facts.get("start_step", 0))
+def prepare(cfg: DeformTrainConfig) -> tuple[TrainPipelineConfig, dict]:
+    """Epochs -> steps, the train split, one checkpoint per epoch; returns (lerobot's config, run facts)."""
+    facts = {"epochs": None, "steps_per_epoch": None}
+    if cfg.resume:  # everything comes from the run's train_config.json
+        return cfg.lerobot_config(), facts
+    if cfg.epochs is not None and cfg.steps is not None:
+        raise ValueError(f"--epochs={cfg.epochs} and --steps={cfg.steps}: give one of them")
+    if cfg.dataset.root is None:
+        if cfg.steps is None or cfg.save_freq is None:
+            raise ValueError("--dataset.root is not set: give --steps and --save_freq (epochs need the local dataset)")
+    else:
+        if cfg.dataset.episodes is None:
+            cfg.dataset.episodes = split_episodes(Path(cfg.dataset.root), "train")
+        facts["steps_per_epoch"] = steps_per_epoch(cfg)
+        if cfg.steps is None:
+            facts["epochs"] = float(cfg.epochs if cfg.epochs is not None else DEFAULT_EPOCHS)
+            if not facts["epochs"] > 0:
+                raise ValueError(f"--epochs={cfg.epochs}: expected > 0")
+            cfg.steps = max(1, round(facts["epochs"] * facts["steps_per_epoch"]))
+        if cfg.save_freq is None:
+            cfg.save_freq = facts["steps_per_epoch"]
+    return cfg.lerobot_config(), facts
 
 
-def write_curves(out_dir: Path, rec: CurveRecorder) -> dict:
-    spe = rec.facts.get("steps_per_epoch") or rec.facts.get("val_every") or max(len(rec.train_mse), 1)
-    start = rec._offset()
-    train = [{"epoch": (start + i + 1) / spe, "step": start + i + 1,
-              "mse": sum(rec.train_mse[i + 1 - spe if i + 1 >= spe else 0 : i + 1]) / min(spe, i + 1)}
-             for i in range(len(rec.train_mse)) if (i + 1) % spe == 0 or i + 1 == len(rec.train_mse)]
-    val = [{"epoch": (start + s) / spe, "step": start + s, "mse": m, "copy_mse": c} for s, (m, c) in rec.val]
-    path = out_dir / "curves.json"
-    curves = {"steps_per_epoch": spe, "train": [], "val": [], "train_step_mse": []}
-    if path.is_file() and start > 0:  # resumed: extend the earlier curves
-        curves = json.loads(path.read_text())
-    curves["train"] += train
-    curves["val"] += val
-    curves["train_step_mse"] += rec.train_mse
-    curves["note"] = ("train: mean teacher-forced MSE of the training steps of each epoch; "
-                      "val: MSE on the dataset's val split after each epoch (epoch 0 = before training); "
-                      "copy_mse: the same MSE for predicting 'nothing changes' (z_{t+1} = z_t) in the "
-                      "encoder's latents of that epoch, the baseline a useful model beats")
-    path.write_text(json.dumps(curves, indent=2))
+# ---- curves from the saved checkpoints -------------------------------------------------------------
+def cached_batches(cfg: TrainPipelineConfig, policy_cfg, episodes: list[int]) -> list[dict]:
+    """The split's training windows, decoded once for all checkpoints."""
+    from lerobot.datasets import LeRobotDataset, LeRobotDatasetMetadata
+    from lerobot.datasets.factory import resolve_delta_timestamps
+
+    meta = LeRobotDatasetMetadata(cfg.dataset.repo_id, root=cfg.dataset.root)
+    ds = LeRobotDataset(cfg.dataset.repo_id, root=cfg.dataset.root, episodes=episodes,
+                        delta_timestamps=resolve_delta_timestamps(policy_cfg, meta),
+                        video_backend=cfg.dataset.video_backend)
+    loader = torch.utils.data.DataLoader(ds, batch_size=cfg.batch_size, shuffle=False, num_workers=0)
+    return list(tqdm(loader, desc="decoding curve data", leave=False))
+
+
+@torch.no_grad()
+def teacher_forced_mse(policy, batches: list[dict]) -> tuple[float, float]:
+    """Frame-weighted (model MSE, no-change MSE) over the batches."""
+    policy.eval()
+    device = next(policy.parameters()).device
+    total, total_copy, count = 0.0, 0.0, 0
+    for batch in batches:
+        batch = {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
+        _, info = policy.forward(batch)
+        n = len(batch["index"])
+        total, total_copy, count = total + info["mse"] * n, total_copy + info["copy_mse"] * n, count + n
+    return total / max(count, 1), total_copy / max(count, 1)
+
+
+def initial_policy(cfg: TrainPipelineConfig):
+    """The policy as lerobot-train initialises it (its seed, its factory; --policy.path: those
+    weights): epoch 0 of the curves."""
+    from lerobot.datasets import LeRobotDatasetMetadata
+    from lerobot.policies.factory import make_policy
+    from lerobot.utils.random_utils import set_seed
+
+    if cfg.seed is not None:
+        set_seed(cfg.seed)
+    return make_policy(cfg.policy, ds_meta=LeRobotDatasetMetadata(cfg.dataset.repo_id, root=cfg.dataset.root))
+
+
+def checkpoint_curves(cfg: TrainPipelineConfig, spe: int) -> dict:
+    from .modeling_deform_wm import DeformWMPolicy
+
+    out_dir = Path(cfg.output_dir)
+    ckpts = sorted((p for p in (out_dir / "checkpoints").iterdir() if p.name.isdigit()), key=lambda p: int(p.name))
+    train_eps = list(cfg.dataset.episodes) if cfg.dataset.episodes is not None else None
+    try:
+        val_eps = split_episodes(Path(cfg.dataset.root), "val") if cfg.dataset.root else []
+    except KeyError:
+        val_eps = []
+    if not val_eps:
+        logging.warning("deform-train: no 'val' split in meta/info.json: no validation curve")
+    splits = {"train": cached_batches(cfg, cfg.policy, train_eps)}
+    if val_eps:
+        splits["val"] = cached_batches(cfg, cfg.policy, val_eps)
+    curves = {"steps_per_epoch": spe, "train": [], "val": []}
+    models = [(int(c.name), c / "pretrained_model") for c in ckpts]
+    old = out_dir / "curves.json"
+    if cfg.resume and old.is_file():  # the policy before training is gone: keep the first run's epoch 0
+        earlier = json.loads(old.read_text())
+        for split in splits:
+            curves[split] = [p for p in earlier.get(split, []) if p["step"] == 0]
+    elif not cfg.resume:
+        models.insert(0, (0, None))
+    for step, path in tqdm(models, desc="curves: checkpoints", unit="ckpt"):
+        policy = initial_policy(cfg) if path is None else DeformWMPolicy.from_pretrained(path)
+        policy.to(cfg.policy.device)
+        for split, batches in splits.items():
+            mse, copy = teacher_forced_mse(policy, batches)
+            curves[split].append({"epoch": step / spe, "step": step, "mse": mse, "copy_mse": copy})
+    curves["note"] = ("teacher-forced MSE of the policy saved at each step (epoch 0: initialised with the run's "
+                      "seed, before training) on the dataset's train and val splits; copy_mse: the same MSE for "
+                      "predicting 'nothing changes' (z_{t+1} = z_t) in that policy's latents, the baseline a "
+                      "useful model beats")
+    return curves
+
+
+def write_curves(out_dir: Path, curves: dict) -> dict:
+    (out_dir / "curves.json").write_text(json.dumps(curves, indent=2))
     import matplotlib
 
     matplotlib.use("Agg")
@@ -208,9 +190,8 @@ def write_curves(out_dir: Path, rec: CurveRecorder) -> dict:
     for ax, key, title in ((axes[0], "train", "Training MSE"), (axes[1], "val", "Validation MSE")):
         pts = curves[key]
         ax.plot([p["epoch"] for p in pts], [p["mse"] for p in pts], marker="o", label="model")
-        if key == "val" and pts and "copy_mse" in pts[-1]:
-            copy = [p for p in pts if "copy_mse" in p]
-            ax.plot([p["epoch"] for p in copy], [p["copy_mse"] for p in copy], ls="--", color="grey",
+        if pts:
+            ax.plot([p["epoch"] for p in pts], [p["copy_mse"] for p in pts], ls="--", color="grey",
                     label="no change (z_t+1 = z_t)")
             ax.legend()
         ax.set(xlabel="epoch", ylabel="MSE (latent)", title=title)
@@ -249,42 +230,32 @@ def write_model_card(pretrained_dir: Path, cfg, curves: dict, facts: dict) -> Pa
     return path
 
 
-def main(argv: list[str] | None = None) -> None:
+def run(cfg: DeformTrainConfig) -> dict:
+    """Pre-step, lerobot-train itself, post-step; returns the curves."""
     from lerobot.scripts import lerobot_train
+
+    train_cfg, facts = prepare(cfg)
+    lerobot_train.train(train_cfg)
+    out_dir = Path(train_cfg.output_dir)
+    spe = facts["steps_per_epoch"] or (steps_per_epoch(train_cfg) if train_cfg.dataset.root else train_cfg.save_freq)
+    curves = write_curves(out_dir, checkpoint_curves(train_cfg, spe))
+    last = out_dir / "checkpoints" / "last" / "pretrained_model"
+    card = write_model_card(last, train_cfg, curves, facts)
+    logging.info(f"deform-train: wrote {out_dir / 'curves.json'}, {out_dir / 'loss_curves.png'}, {card}")
+    return curves
+
+
+@parser.wrap()
+def parse_config(cfg: DeformTrainConfig) -> DeformTrainConfig:
+    """LeRobot's own parser (plugins, --policy.path, --config_path) on sys.argv."""
+    return cfg
+
+
+def main() -> None:
     from lerobot.utils.import_utils import register_third_party_plugins
 
-    argv, facts = prepare_argv(sys.argv[1:] if argv is None else argv)
-    rec = CurveRecorder(facts)
-    original_update, original_make = lerobot_train.update_policy, lerobot_train.make_train_eval_datasets
-    lerobot_train.update_policy = rec.update_policy(original_update)
-    lerobot_train.make_train_eval_datasets = rec.make_datasets(original_make)
-    old_argv = sys.argv
-    sys.argv = ["deform-train", *argv]
-    try:
-        register_third_party_plugins()
-        if _flag(argv, "config_path") is not None and _flag(argv, "resume") == "true":
-            step_file = Path(_flag(argv, "config_path")).parents[1] / "training_state" / "training_step.json"
-            if step_file.is_file():
-                facts["start_step"] = int(json.loads(step_file.read_text())["step"])
-            old_out = json.loads(Path(_flag(argv, "config_path")).read_text()).get("output_dir")
-            old_curves = Path(old_out or "") / "curves.json"
-            if old_out and old_curves.is_file():  # keep validating at the earlier epoch boundaries
-                spe = json.loads(old_curves.read_text()).get("steps_per_epoch")
-                facts["steps_per_epoch"] = spe
-                facts["val_every"] = facts["val_every"] or spe
-        lerobot_train.train()
-    finally:
-        sys.argv = old_argv
-        lerobot_train.update_policy, lerobot_train.make_train_eval_datasets = original_update, original_make
-    cfg = rec.cfg
-    if cfg is None:
-        return
-    out_dir = Path(cfg.output_dir)
-    curves = write_curves(out_dir, rec)
-    last = out_dir / "checkpoints" / "last" / "pretrained_model"
-    if last.is_dir():
-        card = write_model_card(last, cfg, curves, facts)
-        logging.info(f"deform-train: wrote {out_dir / 'curves.json'}, {out_dir / 'loss_curves.png'}, {card}")
+    register_third_party_plugins()
+    run(parse_config())
 
 
 if __name__ == "__main__":
