@@ -16,12 +16,11 @@ import platform
 import time
 from pathlib import Path
 
-from deform_dataset.config import GripConfig, RenderConfig, SimConfig
 from deform_dataset.sim import PlasticineSim
 from eval.goals import GoalSet
 from eval.metrics import chamfer_both
 from eval.oracle import OracleArgs, oracle_plan
-from eval.rollout import config_from_dict
+from eval.settings import load_settings
 
 
 def main() -> None:
@@ -44,9 +43,8 @@ def main() -> None:
     for folder in a.goals:
         gs = GoalSet.load(folder)
         if sim is None:
-            sim_cfg = config_from_dict(SimConfig, gs.sim | {"num_threads": a.threads}, f"{folder}: sim")
-            sim = PlasticineSim(sim_cfg, config_from_dict(GripConfig, gs.grip, "grip"),
-                                config_from_dict(RenderConfig, gs.render, "render"))
+            st = load_settings(goal_set=gs, goals_where=folder, overrides={"sim": {"num_threads": a.threads}})
+            sim = PlasticineSim(st.sim, st.grip, st.render)
         rows = results.setdefault(str(folder), {})
         for g in gs.goals[: a.num]:
             if str(g.index) in rows:

@@ -14,12 +14,12 @@ import argparse
 
 import numpy as np
 
-from deform_dataset.config import GripConfig, RenderConfig, SimConfig
 from deform_dataset.sim import PlasticineSim
 from eval.goals import GoalSet
 from eval.metrics import chamfer_both
 from eval.oracle import search_box
-from eval.rollout import clip_to_workspace, config_from_dict
+from eval.rollout import clip_to_workspace
+from eval.settings import load_settings
 
 
 def main() -> None:
@@ -31,8 +31,8 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     a = ap.parse_args()
     gs = GoalSet.load(a.goals)
-    sim = PlasticineSim(config_from_dict(SimConfig, gs.sim | {"num_threads": a.threads}, "sim"),
-                        config_from_dict(GripConfig, gs.grip, "grip"), config_from_dict(RenderConfig, gs.render, "render"))
+    st = load_settings(goal_set=gs, goals_where=a.goals, overrides={"sim": {"num_threads": a.threads}})
+    sim = PlasticineSim(st.sim, st.grip, st.render)
     lo, hi = search_box(sim.grip_cfg)
     half = (hi - lo) / 2
     sim.reset()

@@ -32,7 +32,7 @@ import numpy as np
 
 from deform_dataset.export import SIM_META, ExportConfig, episode_file, write_datasets
 from eval.goals import COLLECT_SEED_BASE, GOAL_SEED_BASE, GoalSet, make_goal_set
-from eval.rollout import config_from_dict, read_dataset_sim_json
+from eval.settings import config_from_dict
 
 
 @dataclass
@@ -72,6 +72,9 @@ class CollectConfig:
                 raise ValueError(f"{name} is required")
         if self.goals.num < 1:
             raise ValueError(f"--goals.num={self.goals.num}: expected >= 1")
+        if self.goals.seed_base < COLLECT_SEED_BASE or self.goals.seed_base + self.goals.num > GOAL_SEED_BASE:
+            raise ValueError(f"--goals.seed_base={self.goals.seed_base} with --goals.num={self.goals.num}: collection seeds "
+                             f"must lie in [{COLLECT_SEED_BASE}, {GOAL_SEED_BASE}), below every evaluation seed")
         if not 1 <= self.goals.min_grips <= self.goals.max_grips:
             raise ValueError(f"--goals.min_grips={self.goals.min_grips}, --goals.max_grips={self.goals.max_grips}: "
                              f"expected 1 <= min <= max")
@@ -120,8 +123,7 @@ def collect(cfg: CollectConfig) -> dict:
     src, out = Path(cfg.dataset.root), Path(cfg.output_root)
     if out.exists() and any(out.iterdir()) and not cfg.overwrite:
         raise FileExistsError(f"--output_root={out} exists and is not empty; pass --overwrite=true to replace it")
-    sim_meta = read_dataset_sim_json(src)
-    if sim_meta is None:
+    if not (src / SIM_META).is_file():
         raise FileNotFoundError(f"--dataset.root={src}: no {SIM_META} (not a deform-export dataset)")
     meta = json.loads((src / SIM_META).read_text())
     info = json.loads((src / "meta" / "info.json").read_text())

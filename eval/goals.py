@@ -39,8 +39,8 @@ class GoalSuite:
     - in_horizon: exactly `horizon` grips, so a plan of `horizon` grips can reach Chamfer 0 (the replay
       baseline proves it): the ratio to no-op measures the world model and the search, nothing else.
     - ood: the paper's goals, 4-6 grips, more than any training episode (3): shapes the data never held.
-    Seed ranges are disjoint: training episodes use 0..E-1, collection COLLECT_SEED_BASE+, ood
-    GOAL_SEED_BASE+, in_horizon IN_HORIZON_SEED_BASE+ (each at most 1,000,000 goals)."""
+    Seed ranges are disjoint: training episodes 0..E-1 (E < 500,000), collection 500,000-999,999,
+    ood 1,000,000-1,999,999, in_horizon 3,000,000-3,999,999 (the random baseline: 2,000,000 + 1000 x goal seed)."""
 
     name: str
     min_grips: int

@@ -58,7 +58,7 @@ def _fmt(vals, digits=3) -> str:
 def quality_rows(suite: dict) -> list[dict]:
     methods = suite["methods"]
     if "noop" not in methods:
-        raise ValueError("no noop results for this suite: run deform-eval with --baselines=true on the same goals")
+        return []  # quality_table says why
     noop, oracle = methods["noop"], methods.get("oracle", {})
     groups = defaultdict(list)
     for name in methods:
@@ -88,6 +88,9 @@ def quality_table(all_results: list[dict]) -> str:
     for name, suite in collect_by_suite(all_results).items():
         m = suite["methods"]
         out.append(f"### suite {name} ({len(suite['seeds'])} goals)\n")
+        if "noop" not in m:
+            out.append("no noop results for these goals: the ratios need deform-eval --baselines=true on them\n")
+            continue
         out.append("| configuration | seeds | CD mean-L2 (m) | / noop | paired diff vs noop (m) | closer | / oracle |")
         out.append("|---|---|---|---|---|---|---|")
         for r in quality_rows(suite):

@@ -163,3 +163,52 @@ def test_collect_appends_executed_plans_as_lerobot_episodes_training_reads(tiny_
     batch = torch.utils.data.default_collate([ds[i] for i in range(12, 15)])  # collected frames train
     loss, _ = policy.forward(batch)
     assert torch.isfinite(loss)
+
+
+def test_goal_suites_grip_counts_and_disjoint_seeds():
+    from eval.collect import CollectGoals
+    from eval.evaluate import GoalsArgs
+    from eval.goals import goal_suite
+
+    ih, ood = goal_suite("in_horizon", 3), goal_suite("ood", 3)
+    assert (ih.min_grips, ih.max_grips) == (3, 3) and (ood.min_grips, ood.max_grips) == (4, 6)
+    assert goal_suite("in_horizon", 2).max_grips == 2  # the planner's horizon, whatever it is
+    ranges = [range(0, 1000), range(CollectGoals().seed_base, ood.seed_base),  # training, collection
+              range(ood.seed_base, ood.seed_base + 1_000_000), range(ih.seed_base, ih.seed_base + 1_000_000)]
+    for i, a in enumerate(ranges):
+        for b in ranges[i + 1:]:
+            assert not set(a) & set(b)
+    assert GoalsArgs(suite="in_horizon").resolved(3) == {"num": 15, "min_grips": 3, "max_grips": 3,
+                                                          "seed_base": ih.seed_base, "suite": "in_horizon"}
+    with pytest.raises(ValueError, match="--goals.suite=ood fixes the grips and seeds: drop --goals.min_grips"):
+        GoalsArgs(suite="ood", min_grips=2).resolved(3)
+    with pytest.raises(ValueError, match="expected one of"):
+        goal_suite("easy", 3)
+
+
+def test_deform_eval_both_suites_with_oracle_writes_paired_quality(tmp_path):
+    import json
+
+    from eval.evaluate import run_cli
+
+    out = tmp_path / "both"
+    by_suite = run_cli(["--goals.suite=both", "--goals.num=1", f"--output_dir={out}", "--plan.horizon=1",
+                        "--random.draws=1", "--oracle.enabled=true", "--oracle.samples=4", "--oracle.iterations=1",
+                        "--oracle.elites=2", "--sim.n_particles=500", "--sim.grid_size=32"])
+    assert set(by_suite) == {"in_horizon", "ood"}
+    ih = json.loads((out / "in_horizon" / "results.json").read_text())
+    ood = json.loads((out / "ood" / "results.json").read_text())
+    assert ih["goal_set"]["suite"] == "in_horizon" and ih["goal_set"]["num_grips"] == [1]
+    assert ood["goal_set"]["suite"] == "ood" and 4 <= ood["goal_set"]["num_grips"][0] <= 6
+    assert ih["goal_set"]["seeds"] != ood["goal_set"]["seeds"]
+    oracle = ih["methods"]["oracle"]
+    assert oracle["cem"]["samples"] == 4 and len(oracle["per_goal"][0]["actions"]) == 1
+    assert oracle["mean"]["chamfer_l2"] < ih["methods"]["noop"]["mean"]["chamfer_l2"]  # 4 tries at 1 grip
+    quality = (out / "quality.md").read_text()
+    assert "### suite in_horizon" in quality and "### suite ood" in quality and "| oracle |" in quality
+    # reuse the same goals: --goals.path names the earlier run's folder
+    again = run_cli(["--goals.suite=both", f"--goals.path={out}", f"--output_dir={tmp_path / 'again'}",
+                     "--plan.horizon=1", "--random.draws=1", "--baselines=true", "--sim.n_particles=500",
+                     "--sim.grid_size=32"])
+    assert again["in_horizon"]["goal_set"]["seeds"] == ih["goal_set"]["seeds"]
+    assert again["in_horizon"]["methods"]["noop"]["mean"] == ih["methods"]["noop"]["mean"]

@@ -18,7 +18,6 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from deform_dataset.config import RenderConfig
 from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamWConfig
 from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
@@ -31,6 +30,8 @@ CEM_COSTS = ("final", "sum")
 @PreTrainedConfig.register_subclass("deform_wm")
 @dataclass
 class DeformWMConfig(PreTrainedConfig):
+    push_to_hub: bool = False  # LeRobot's default is True (and then demands a repo_id); opt in instead
+
     # --- data keys and windows -------------------------------------------------------
     image_key: str = "observation.images.top"
     goal_key: str = "observation.images.goal"  # goal image at inference (select_action)
@@ -80,7 +81,9 @@ class DeformWMConfig(PreTrainedConfig):
     # and the grip depth): the grip acts locally, and 150 transitions are too few for the ViT to
     # learn from a global 4-d action which patches it touches. Needs the camera's field of view.
     gripper_frame_actions: bool = True
-    camera_view_size: float = RenderConfig.view_size  # m of floor across the image (the renderer's)
+    # m of floor across the image. None: read from the dataset's meta/deform_sim.json when the
+    # policy is built for training (simulator_meta.py); config.json then carries it.
+    camera_view_size: float | None = None
     predict_delta: bool = True  # dynamics predicts z_{t+1} - z_t (head zero-initialised: starts as "no change")
     train_bf16: bool = True  # bf16 autocast inside forward (AMX on CPU, ~2x); loss in fp32
     # Multi-step loss (TD-MPC2's latent consistency): also roll the dynamics open loop from the
@@ -158,6 +161,8 @@ class DeformWMConfig(PreTrainedConfig):
                              f"{self.cem_disagreement_weight}: expected >= 0")
         if len(self.action_low) != len(self.action_high):
             raise ValueError("policy.action_low and policy.action_high differ in length")
+        if self.camera_view_size is not None and not self.camera_view_size > 0:
+            raise ValueError(f"policy.camera_view_size={self.camera_view_size}: expected > 0 m")
 
     @property
     def patches_per_side(self) -> int:
