@@ -21,7 +21,7 @@ from tqdm import tqdm
 from deform_dataset.export import episode_file
 from eval.evaluate import resolve_checkpoint
 from eval.goals import GoalSet
-from eval.metrics import chamfer_distance
+from eval.metrics import chamfer_both
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from policies.deform_wm.modeling_deform_wm import DeformWMPolicy
 
@@ -51,7 +51,7 @@ def main() -> None:
     goals_dir, root, runs = Path(sys.argv[1]), Path(sys.argv[2]), sys.argv[3:]
     goals = GoalSet.load(goals_dir)
     images, particles = load_states(root)
-    cds = [np.array([chamfer_distance(g.particles, p, squared=False) for p in particles]) for g in goals.goals]
+    cds = [np.array([chamfer_both(g.particles, p)["chamfer_l2"] for p in particles]) for g in goals.goals]
     print(f"{len(goals)} goals x {len(particles)} states; oracle retrieval CD {np.mean([cd.min() for cd in cds]):.4f}, "
           f"untouched cube {np.mean([cd[0] for cd in cds]):.4f}")
     goal_images = [torch.from_numpy(g.image_224).permute(2, 0, 1).float() / 255 for g in goals.goals]

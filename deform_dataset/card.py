@@ -13,14 +13,14 @@ def fill(template: str, values: dict[str, str]) -> str:
     return re.sub(r"{{(\w+)}}", lambda m: str(values[m.group(1)]), template)
 
 
-def fill_dataset_card(template: str, cfg, counts: dict, command: str) -> str:
-    from deform_dataset.export import splits
-
+def fill_dataset_card(template: str, cfg, counts: dict, command: str, splits: dict) -> str:
+    """cfg: the ExportConfig; splits: meta/info.json's splits (export.splits), passed in so this
+    module does not import the export that imports it."""
     sim, grip, mat = cfg.sim, cfg.grip, cfg.sim.material
     return fill(template, {
         "repo_id": cfg.repo_id,
         "episodes": cfg.episodes,
-        "splits": json.dumps(splits(cfg)),
+        "splits": json.dumps(splits),
         "grips": cfg.grips,
         "grip_frames": counts["grip_frames"],
         "control_frames": counts["control_frames"],

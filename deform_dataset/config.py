@@ -7,7 +7,9 @@ The MPM domain is the cube [-0.5, 0.5] x [-0.5, 0.5] x [-floor_height, 1 - floor
 
 from __future__ import annotations
 
+import dataclasses
 import math
+import typing
 from dataclasses import dataclass, field
 
 
@@ -48,6 +50,7 @@ class MaterialConfig:
 class SimConfig:
     n_particles: int = 10_000
     grid_size: int = 64  # cells per side of the unit domain
+    boundary_cells: int = 3  # the floor lies this many cells above the domain's bottom; walls as far in
     dt: float | None = None  # None: derived from the stability rule (dt_safety * dt_limit)
     dt_safety: float = 0.8
     substeps: int = 20  # MPM substeps per env step
@@ -69,8 +72,8 @@ class SimConfig:
 
     @property
     def floor_height(self) -> float:
-        """Height of the floor above the bottom of the MPM domain (3 boundary cells)."""
-        return 3 * self.dx
+        """Height of the floor above the bottom of the MPM domain (boundary_cells cells)."""
+        return self.boundary_cells * self.dx
 
     @property
     def dt_limit(self) -> float:
@@ -89,6 +92,8 @@ class SimConfig:
         self.material.validate()
         if self.n_particles <= 0:
             raise ValueError(f"sim.n_particles={self.n_particles}: expected a positive particle count")
+        if not 1 <= self.boundary_cells < self.grid_size // 4:
+            raise ValueError(f"sim.boundary_cells={self.boundary_cells}: expected 1..{self.grid_size // 4 - 1}")
         if self.grid_size < 16:
             raise ValueError(f"sim.grid_size={self.grid_size}: expected >= 16 cells per side")
         if self.substeps <= 0:
@@ -118,6 +123,7 @@ class GripConfig:
     finger_radius: float = 0.025  # m
     finger_length: float = 0.2  # m, the fingers reach from z to z + finger_length
     closed_gap: float = 0.11  # m, distance between the finger axes when fully closed (surfaces 6 cm apart)
+    home_gap: float = 0.44  # m, between the finger axes while parked between grips (at the view's edge)
     approach_clearance: float = 0.02  # m, between material and finger surface when a grip starts
     # Workspace: actions outside these ranges are refused. z is the fingertip height above the floor.
     x_range: tuple[float, float] = (-0.06, 0.06)
@@ -159,3 +165,21 @@ class EpisodeConfig:
 
     fps: int = 13  # control-rate dataset: a 40-step grip lasts 40 / 13 = 3.1 s of recorded time
     grip_fps: int = 1  # grip-level dataset: one frame per grip boundary
+
+
+def config_from_dict(cls, data: dict, where: str):
+    """Rebuild a (nested) config dataclass from its asdict() form; unknown keys are an error."""
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ValueError(f"{where}: unknown {cls.__name__} field(s) {unknown}; known: {sorted(names)}")
+    kwargs = {}
+    for key, value in data.items():
+        hint = hints.get(key)
+        if dataclasses.is_dataclass(hint) and isinstance(value, dict):
+            value = config_from_dict(hint, value, f"{where}.{key}")
+        elif isinstance(value, list):
+            value = tuple(value)  # JSON turned the tuple ranges into lists
+        kwargs[key] = value
+    return cls(**kwargs)

@@ -189,7 +189,7 @@ def write_datasets(cfg: ExportConfig, cache: Path, grip_root: Path, frames_root:
 def write_card(cfg: ExportConfig, root: Path, counts: dict, command: str) -> None:
     from deform_dataset.card import fill_dataset_card
 
-    (root / "README.md").write_text(fill_dataset_card(CARD_TEMPLATE.read_text(), cfg, counts, command))
+    (root / "README.md").write_text(fill_dataset_card(CARD_TEMPLATE.read_text(), cfg, counts, command, splits(cfg)))
 
 
 # ---- the command ------------------------------------------------------------------------------

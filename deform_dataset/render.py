@@ -35,23 +35,25 @@ def downsample(image: np.ndarray, size: int) -> np.ndarray:
 
 @ti.data_oriented
 class TopDownRenderer:
-    def __init__(self, cfg: RenderConfig, sim):
-        self.cfg, self.sim = cfg, sim
+    """Draws what it is given (particles, fingers): it holds no reference to the simulator."""
+
+    def __init__(self, cfg: RenderConfig, cube_size: float, n_particles: int, finger_radius: float):
+        self.cfg = cfg
         s = cfg.image_size
         self.pixel = cfg.view_size / s  # metres per pixel
-        spacing = (sim.cfg.cube_size**3 / sim.cfg.n_particles) ** (1 / 3)
+        spacing = (cube_size**3 / n_particles) ** (1 / 3)
         self.splat_radius = 0.8 * spacing  # overlapping caps: a closed surface at any particle count
-        self.cube_size = sim.cfg.cube_size
+        self.cube_size, self.finger_radius = cube_size, finger_radius
         self.height = ti.field(ti.f32, (s, s))
         self.smooth = ti.field(ti.f32, (s, s))
         self.rgb = ti.Vector.field(3, ti.u8, (s, s))
 
-    def render(self) -> np.ndarray:
-        sim = self.sim
-        self.splat(sim.x, sim.offset[0], sim.offset[1], sim.offset[2])
+    def render(self, x, offset: np.ndarray, fingers_xy: np.ndarray) -> np.ndarray:
+        """x: the particle field (simulation frame), offset: simulation frame -> world,
+        fingers_xy: (2, 2) world x, y of the two finger axes. Returns (S, S, 3) uint8."""
+        self.splat(x, offset[0], offset[1], offset[2])
         self.blur()
-        feet = sim.finger_pos.to_numpy().astype(np.float64) - sim.offset
-        self.shade(feet[0, 0], feet[0, 1], feet[1, 0], feet[1, 1])
+        self.shade(fingers_xy[0, 0], fingers_xy[0, 1], fingers_xy[1, 0], fingers_xy[1, 1])
         return self.rgb.to_numpy()
 
     @ti.kernel
@@ -103,7 +105,7 @@ class TopDownRenderer:
                 lambert = 0.35 + 0.65 * ti.max(normal.dot(light), 0.0)
                 colour = ti.Vector(PLASTICINE_RGB) * lambert * (0.8 + 0.2 * ti.min(h / self.cube_size, 1.5))
             wx, wy = (j + 0.5) * px - half, half - (i + 0.5) * px
-            r2 = self.sim.finger_radius ** 2
+            r2 = self.finger_radius ** 2
             if (wx - f0x) ** 2 + (wy - f0y) ** 2 < r2 or (wx - f1x) ** 2 + (wy - f1y) ** 2 < r2:
                 colour = ti.Vector(FINGER_RGB)
             self.rgb[i, j] = ti.cast(ti.math.clamp(colour * 255 + 0.5, 0, 255), ti.u8)

@@ -164,7 +164,7 @@ class PlasticineSim:
         self.finger_pos = ti.Vector.field(3, ti.f32, 2)
         self.finger_vel = ti.Vector.field(3, ti.f32, 2)
         self.bounds = ti.field(ti.i32, 7)  # min cell xyz, max cell xyz, NaN flag
-        self.renderer = TopDownRenderer(render or RenderConfig(), self)
+        self.renderer = TopDownRenderer(render or RenderConfig(), c.cube_size, c.n_particles, self.finger_radius)
         self.reset()
 
     # ---- state ---------------------------------------------------------------------------
@@ -197,7 +197,7 @@ class PlasticineSim:
     def home_state(self) -> np.ndarray:
         """Where the open fingers wait between grips: at the view's edge, away from the material."""
         g = self.grip_cfg
-        return np.array([0.0, 0.0, g.z_range[1], 0.0, 0.44], dtype=np.float32)
+        return np.array([0.0, 0.0, g.z_range[1], 0.0, g.home_gap], dtype=np.float32)
 
     def park_fingers(self) -> None:
         self.set_fingers(self.home_state())
@@ -403,7 +403,7 @@ class PlasticineSim:
 
     @ti.kernel
     def grid_update(self, x0: ti.i32, y0: ti.i32, z0: ti.i32, x1: ti.i32, y1: ti.i32, z1: ti.i32):
-        floor_cell = 3
+        floor_cell = self.cfg.boundary_cells
         for I in ti.grouped(ti.ndrange((x0, x1), (y0, y1), (z0, z1))):
             v = ti.Vector.zero(ti.f32, 3)
             mm = self.grid_mm[I]
@@ -421,7 +421,7 @@ class PlasticineSim:
                     else:
                         v = self.coulomb(v, ti.Vector([0.0, 0.0, 1.0]), self.floor_friction)
                 for d in ti.static(range(2)):  # side walls: free-slip
-                    if (I[d] < 3 and v[d] < 0) or (I[d] > self.n - 3 and v[d] > 0):
+                    if (I[d] < floor_cell and v[d] < 0) or (I[d] > self.n - floor_cell and v[d] > 0):
                         v[d] = 0
             self.grid_v[I] = v
 
@@ -449,4 +449,5 @@ class PlasticineSim:
     # ---- images ------------------------------------------------------------------------------
     def render(self) -> np.ndarray:
         """Top-down orthographic RGB image, uint8 (S, S, 3), S = render.image_size (512)."""
-        return self.renderer.render()
+        feet = self.finger_pos.to_numpy().astype(np.float64) - self.offset
+        return self.renderer.render(self.x, self.offset, feet[:, :2])

@@ -38,7 +38,7 @@ import numpy as np
 
 from eval import report
 from eval.cards import update_model_card
-from eval.goals import GOAL_SEED_BASE, GoalSet, action_array, make_goal_set, plain_dict
+from eval.goals import GOAL_DEFAULTS, GoalSet, action_array, make_goal_set, plain_dict
 from eval.metrics import SHAPE_METRICS
 from eval.rollout import GripExecutor, Rollout, score
 from eval.settings import GripOverrides, RenderOverrides, SimOverrides, SimSettings, given, load_settings
@@ -51,14 +51,14 @@ OUTPUT_FILES = ("results.json", "results.md", "results.png", "rollouts.rrd", "ro
 @dataclass
 class GoalsArgs:
     path: str | None = None  # an existing goal set folder; None: make one into <output_dir>/goals
-    num: int | None = None  # None: 5 (or the goal set's); given with --goals.path, it must match it
-    min_grips: int | None = None  # None: 4 (training episodes have 3 grips: 4-6 is out of distribution)
-    max_grips: int | None = None  # None: 6
-    seed_base: int | None = None  # None: GOAL_SEED_BASE; goal k uses seed seed_base + k
+    # None: eval.goals.GOAL_DEFAULTS (5 goals of 4-6 grips); given with --goals.path, it must match the set
+    num: int | None = None
+    min_grips: int | None = None
+    max_grips: int | None = None
+    seed_base: int | None = None  # goal k uses seed seed_base + k (held out from training's 0..E-1)
 
     def resolved(self) -> dict:
-        defaults = {"num": 5, "min_grips": 4, "max_grips": 6, "seed_base": GOAL_SEED_BASE}
-        return {k: d if getattr(self, k) is None else getattr(self, k) for k, d in defaults.items()}
+        return {k: d if getattr(self, k) is None else getattr(self, k) for k, d in GOAL_DEFAULTS.items()}
 
 
 @dataclass

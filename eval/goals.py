@@ -28,6 +28,9 @@ from eval.cards import default_mode
 
 FORMAT_VERSION = 1
 GOAL_SEED_BASE = 1_000_000
+# The default goal set of deform-eval and the lerobot-eval env: training episodes have 3 grips,
+# so 4-6 grips make the goals out of distribution.
+GOAL_DEFAULTS = {"num": 5, "min_grips": 4, "max_grips": 6, "seed_base": GOAL_SEED_BASE}
 # Fields that do not change the simulated outcome or the images: never a reason to refuse.
 IGNORED_SIM_FIELDS = {"arch", "num_threads"}
 
@@ -128,10 +131,14 @@ class GoalSet:
 
     def check_compatible(self, sim_cfg, grip_cfg, render_cfg, where: str) -> None:
         """Refuse a goal set made with a different simulator, gripper or camera: the metrics would not compare."""
+        from deform_dataset.config import config_from_dict
+
         problems = []
-        problems += config_diff("sim", self.sim, plain_dict(sim_cfg), IGNORED_SIM_FIELDS)
-        problems += config_diff("grip", self.grip, plain_dict(grip_cfg), set())
-        problems += config_diff("render", self.render, plain_dict(render_cfg), set())
+        for part, stored, current in (("sim", self.sim, sim_cfg), ("grip", self.grip, grip_cfg),
+                                      ("render", self.render, render_cfg)):
+            # through the dataclass: a field added since the set was made counts with its default
+            stored = plain_dict(config_from_dict(type(current), stored, f"{where}: {part}"))
+            problems += config_diff(part, stored, plain_dict(current), IGNORED_SIM_FIELDS if part == "sim" else set())
         if problems:
             raise ValueError(
                 f"goal set {where} was made with another simulator than the one evaluating: "

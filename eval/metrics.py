@@ -38,14 +38,6 @@ def directional_nn_distances(a, b) -> tuple[np.ndarray, np.ndarray]:
     return d_ab, d_ba
 
 
-def chamfer_distance(a, b, squared: bool) -> float:
-    """Symmetric Chamfer distance: sum of the two directional means (see the module docstring)."""
-    d_ab, d_ba = directional_nn_distances(a, b)
-    if squared:
-        return float(np.mean(d_ab**2) + np.mean(d_ba**2))
-    return float(np.mean(d_ab) + np.mean(d_ba))
-
-
 def chamfer_both(a, b) -> dict[str, float]:
     """Both forms from one pair of KD-tree queries: {"chamfer_sq": CD2, "chamfer_l2": CD1}."""
     d_ab, d_ba = directional_nn_distances(a, b)

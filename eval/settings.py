@@ -13,7 +13,7 @@ import dataclasses
 import typing
 from dataclasses import dataclass, field, make_dataclass
 
-from deform_dataset.config import GripConfig, RenderConfig, SimConfig
+from deform_dataset.config import GripConfig, RenderConfig, SimConfig, config_from_dict
 from eval.goals import IGNORED_SIM_FIELDS, GoalSet, config_diff, plain_dict
 
 PARTS = {"sim": SimConfig, "grip": GripConfig, "render": RenderConfig}
@@ -57,24 +57,6 @@ def given(overrides) -> dict:
     return out
 
 
-def config_from_dict(cls, data: dict, where: str):
-    """Rebuild a (nested) config dataclass from its asdict() form; unknown keys are an error."""
-    hints = typing.get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - names)
-    if unknown:
-        raise ValueError(f"{where}: unknown {cls.__name__} field(s) {unknown}; known: {sorted(names)}")
-    kwargs = {}
-    for key, value in data.items():
-        hint = hints.get(key)
-        if dataclasses.is_dataclass(hint) and isinstance(value, dict):
-            value = config_from_dict(hint, value, f"{where}.{key}")
-        elif isinstance(value, list):
-            value = tuple(value)  # JSON turned the tuple ranges into lists
-        kwargs[key] = value
-    return cls(**kwargs)
-
-
 def _apply(cfg, values: dict, stored: dict | None, prefix: str, source: str, flag: str) -> None:
     for name, value in values.items():
         if not hasattr(cfg, name):
@@ -98,9 +80,10 @@ def load_settings(checkpoint_metas: list[dict] = (), goal_set: GoalSet | None = 
     base, source = {}, "defaults"
     if checkpoint_metas:
         ref = checkpoint_metas[0]
+        full = lambda meta, part: plain_dict(config_from_dict(PARTS[part], meta[part], meta["_path"]))  # noqa: E731
         for other in checkpoint_metas[1:]:
             for part in PARTS:
-                probs = config_diff(part, ref[part], other[part], IGNORED_SIM_FIELDS)
+                probs = config_diff(part, full(ref, part), full(other, part), IGNORED_SIM_FIELDS)
                 if probs:
                     raise ValueError(f"the checkpoints were trained in different simulators "
                                      f"({ref['_path']} vs {other['_path']}): " + "; ".join(probs))

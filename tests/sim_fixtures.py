@@ -1,6 +1,6 @@
 """Small simulator configurations shared by the tests (2k-3k particles, coarse grids)."""
 
-from deform_dataset.config import GripConfig, RenderConfig, SimConfig
+from deform_dataset.config import RenderConfig, SimConfig
 
 
 def small_sim(**overrides) -> SimConfig:
@@ -10,5 +10,3 @@ def small_sim(**overrides) -> SimConfig:
 def tiny_render() -> RenderConfig:
     return RenderConfig(image_size=256, out_size=224)
 
-
-SMALL_GRIP = GripConfig()

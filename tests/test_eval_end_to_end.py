@@ -249,3 +249,10 @@ def test_read_only_checkpoint_fails_before_the_work(tmp_path, artefacts, monkeyp
     with pytest.raises(PermissionError, match=r"README.md: not writable.*--update_cards=false"):
         main([f"--policy.path={ckpt}", f"--goals.path={goals}", f"--output_dir={tmp_path / 'o'}"])
     assert not (tmp_path / "o").exists()
+
+
+def test_console_script_reports_missing_checkpoint(tmp_path):
+    exe = Path(sys.executable).with_name("deform-eval")
+    proc = subprocess.run([str(exe), f"--policy.path={tmp_path / 'missing'}", f"--output_dir={tmp_path / 'o'}",
+                           *TINY_SIM_FLAGS], capture_output=True, text=True, timeout=120)
+    assert proc.returncode != 0 and "no checkpoint there" in proc.stderr

@@ -85,15 +85,3 @@ def test_update_model_card_writes_atomically(tmp_path):
     assert "table" in (tmp_path / "README.md").read_text()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["README.md"]
 
-
-def test_seeds_aggregation():
-    from eval.seeds import seeds_table
-
-    def m(cd):
-        return {"mean": {"chamfer_sq": cd**2, "chamfer_l2": cd, "image_mse": 0.1}}
-
-    results = {"methods": {"deform_wm[learned]@s0": m(0.02), "deform_wm[learned]@s1": m(0.04),
-                           "noop": m(0.05), "random": m(0.1)}}
-    table = seeds_table(results)
-    assert "| deform_wm[learned] | 2 | " in table and "0.03 ± 0.01" in table
-    assert "learned / random mean CD (mean-L2): 0.300 (meets" in table

@@ -11,6 +11,8 @@ import pytest
 
 from tests.eval_fixtures import make_tiny_checkpoint, shared_goal_set
 
+from eval.lerobot_env.env import DEFAULT_SUCCESS_THRESHOLD
+
 
 @pytest.fixture(scope="module")
 def goals(tmp_path_factory):
@@ -82,6 +84,11 @@ def test_lerobot_eval_runs_the_policy(goals, tmp_path):
     assert proc.returncode == 0, proc.stderr[-4000:]
     info = json.loads((out / "eval_info.json").read_text())
     overall = info["overall"]
-    assert overall["n_episodes"] == 2 and 0.0 <= overall["pc_success"] <= 100.0
+    assert overall["n_episodes"] == 2
+    # success is "some grip came within the threshold", i.e. max reward (= -Chamfer) above -threshold
+    episodes = info["per_episode"]
+    success = [e["max_reward"] > -DEFAULT_SUCCESS_THRESHOLD for e in episodes]
+    assert [e["success"] for e in episodes] == success
+    assert overall["pc_success"] == pytest.approx(100 * np.mean(success))
     assert -1.0 < overall["avg_max_reward"] < 0.0  # reward = -Chamfer (mean-L2) after each grip
     assert all(Path(p).is_file() for p in overall["video_paths"])

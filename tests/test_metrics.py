@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from eval.metrics import chamfer_both, chamfer_distance, directional_nn_distances, image_mse
+from eval.metrics import chamfer_both, directional_nn_distances, image_mse
 
 
 def test_chamfer_hand_computed():
@@ -14,41 +14,41 @@ def test_chamfer_hand_computed():
     d_ab, d_ba = directional_nn_distances(a, b)
     np.testing.assert_allclose(d_ab, [0, 1])
     np.testing.assert_allclose(d_ba, [0, 2, 3])
-    assert chamfer_distance(a, b, squared=False) == pytest.approx((0 + 1) / 2 + (0 + 2 + 3) / 3)
-    assert chamfer_distance(a, b, squared=True) == pytest.approx((0 + 1) / 2 + (0 + 4 + 9) / 3)
+    assert chamfer_both(a, b)["chamfer_l2"] == pytest.approx((0 + 1) / 2 + (0 + 2 + 3) / 3)
+    assert chamfer_both(a, b)["chamfer_sq"] == pytest.approx((0 + 1) / 2 + (0 + 4 + 9) / 3)
     assert chamfer_both(a, b) == {"chamfer_sq": pytest.approx(0.5 + 13 / 3), "chamfer_l2": pytest.approx(0.5 + 5 / 3)}
 
 
 def test_chamfer_symmetric_and_zero_on_identical():
     rng = np.random.default_rng(0)
     a, b = rng.normal(size=(500, 3)), rng.normal(size=(300, 3))
-    for sq in (True, False):
-        assert chamfer_distance(a, b, sq) == pytest.approx(chamfer_distance(b, a, sq))
-        assert chamfer_distance(a, a, sq) == 0.0
-        assert chamfer_distance(a, a[::-1], sq) == 0.0  # order does not matter
-        assert chamfer_distance(a, b, sq) > 0
+    for key in ("chamfer_sq", "chamfer_l2"):
+        assert chamfer_both(a, b)[key] == pytest.approx(chamfer_both(b, a)[key])
+        assert chamfer_both(a, a)[key] == 0.0
+        assert chamfer_both(a, a[::-1])[key] == 0.0  # order does not matter
+        assert chamfer_both(a, b)[key] > 0
 
 
 def test_chamfer_translation():
     # Shifting a cloud whose points are far apart (spacing 10) by 0.1 moves every nearest neighbour by 0.1.
     a = np.stack(np.meshgrid(*[np.arange(4) * 10.0] * 3), -1).reshape(-1, 3)
     b = a + np.array([0.1, 0, 0])
-    assert chamfer_distance(a, b, squared=False) == pytest.approx(0.2)
-    assert chamfer_distance(a, b, squared=True) == pytest.approx(0.02)
+    assert chamfer_both(a, b)["chamfer_l2"] == pytest.approx(0.2)
+    assert chamfer_both(a, b)["chamfer_sq"] == pytest.approx(0.02)
 
 
 def test_chamfer_matches_brute_force():
     rng = np.random.default_rng(1)
     a, b = rng.random((200, 3)), rng.random((150, 3))
     d = np.linalg.norm(a[:, None] - b[None], axis=-1)
-    assert chamfer_distance(a, b, False) == pytest.approx(d.min(1).mean() + d.min(0).mean(), rel=1e-12)
-    assert chamfer_distance(a, b, True) == pytest.approx((d**2).min(1).mean() + (d**2).min(0).mean(), rel=1e-12)
+    assert chamfer_both(a, b)["chamfer_l2"] == pytest.approx(d.min(1).mean() + d.min(0).mean(), rel=1e-12)
+    assert chamfer_both(a, b)["chamfer_sq"] == pytest.approx((d**2).min(1).mean() + (d**2).min(0).mean(), rel=1e-12)
 
 
 @pytest.mark.parametrize("bad", [np.zeros((0, 3)), np.zeros((5, 2)), np.array([[0, 0, np.nan]])])
 def test_chamfer_bad_input(bad):
     with pytest.raises(ValueError, match="point cloud"):
-        chamfer_distance(bad, np.zeros((3, 3)), squared=True)
+        chamfer_both(bad, np.zeros((3, 3)))
 
 
 def test_image_mse():

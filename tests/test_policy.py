@@ -6,7 +6,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from tests.wm_fixtures import IMAGE_KEY, REPO_ID, tiny_config, tiny_grip_dataset  # noqa: F401
+from tests.wm_fixtures import REPO_ID, tiny_config, tiny_grip_dataset  # noqa: F401
 
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.policies.factory import get_policy_class, make_pre_post_processors

@@ -3,7 +3,6 @@ verifies, and the native viewer renders it headless."""
 
 import glob
 import os
-import shutil
 import subprocess
 from collections import defaultdict
 from pathlib import Path
@@ -115,5 +114,9 @@ def test_headless_screenshot_not_blank(recording, tmp_path):
     assert n > 5000, f"screenshot has only {n} distinct colours: a blank UI, not the recording"
 
 
-def test_rerun_bin_exists():
-    assert RERUN_BIN.is_file() or shutil.which("rerun")
+def test_rerun_viewer_matches_the_sdk_that_writes_the_recording():
+    """The documented viewer is the rerun-sdk's own binary; another version may not read the .rrd."""
+    import rerun
+
+    out = subprocess.run([str(RERUN_BIN), "--version"], capture_output=True, text=True, timeout=60, check=True)
+    assert rerun.__version__ in out.stdout.split(), out.stdout

@@ -8,6 +8,7 @@ from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
 from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
 
+from eval.goals import GOAL_DEFAULTS
 from eval.lerobot_env.env import DEFAULT_SUCCESS_THRESHOLD
 
 
@@ -18,9 +19,9 @@ class DeformGripEnvConfig(EnvConfig):
     fps: int = 1  # one grip per step, as in the grip-level dataset
     episode_length: int = 3  # grips per episode (the planner's horizon in the paper)
     goals_path: str | None = None  # a deform-eval goal set; None: make the default held-out goals
-    goals_num: int = 5
-    goals_min_grips: int = 4
-    goals_max_grips: int = 6
+    goals_num: int = GOAL_DEFAULTS["num"]
+    goals_min_grips: int = GOAL_DEFAULTS["min_grips"]
+    goals_max_grips: int = GOAL_DEFAULTS["max_grips"]
     settings_path: str | None = None  # a checkpoint (its deform_sim.json) or a dataset root: the simulator settings
     n_particles: int | None = None  # simulator overrides (None: from the goal set / dataset / defaults)
     grid_size: int | None = None

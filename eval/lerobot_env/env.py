@@ -5,6 +5,8 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 
+from eval.goals import GOAL_DEFAULTS
+
 GYM_ID = "gym_deform_grip/DeformGrip-v0"
 # Mean-L2 Chamfer (sum of the two directional means, metres) under which a goal counts as reached.
 # Measured on the default goal set (5 goals of 4-6 grips, 10k particles, sticky floor): the
@@ -17,8 +19,9 @@ class DeformGripEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 1}
 
     def __init__(self, goals_path: str | None = None, settings_path: str | None = None,
-                 sim_overrides: dict | None = None, goals_num: int = 5, goals_min_grips: int = 4,
-                 goals_max_grips: int = 6, success_threshold: float = DEFAULT_SUCCESS_THRESHOLD,
+                 sim_overrides: dict | None = None, goals_num: int = GOAL_DEFAULTS["num"],
+                 goals_min_grips: int = GOAL_DEFAULTS["min_grips"],
+                 goals_max_grips: int = GOAL_DEFAULTS["max_grips"], success_threshold: float = DEFAULT_SUCCESS_THRESHOLD,
                  max_episode_steps: int = 3, render_mode: str = "rgb_array"):
         from eval.goals import GoalSet
         from eval.settings import load_settings

@@ -1,7 +1,8 @@
 """Observation encoders: images (B, 3, H, W) in [0, 1] -> patch latents (B, N, D).
 
 - LearnedPatchEncoder: 14x14 RGB patches -> Linear -> LayerNorm, trained with the dynamics
-  (the paper's "LE"); collapse is prevented by the VICReg terms in the policy's loss.
+  (the paper's "LE"); collapse is prevented by the policy's patch-reconstruction loss (or,
+  if their weights are set, its VICReg terms).
 - DinoV2Encoder: DINOv2 ViT-S/14, frozen, parameter names identical to the official
   ``dinov2_vits14_pretrain.pth`` so that file loads with ``strict=True``. Output = patch
   tokens after the final norm (``x_norm_patchtokens``), no CLS token.

@@ -4,7 +4,8 @@ Training (``forward``, used by lerobot-train): frames t-H+1..t+1 and actions t-H
 encoded to patch latents; the frame-causal dynamics predicts frame i+1 at every history
 position i (teacher forcing); the loss is the MSE to the encoded frames, masked where the
 input frame, its action or the target is padding (``*_is_pad``), plus, for the learned
-encoder, VICReg variance/covariance terms that make a constant embedding costly.
+encoder, a linear patch-reconstruction loss that makes a constant embedding costly (by default;
+VICReg variance/covariance terms are the alternative, off unless their weights are set).
 
 Inference API (what eval/ calls; images are uint8 numpy (B, 224, 224, 3), uint8 torch
 (B, H, W, 3) / (B, 3, H, W), or float torch (B, 3, H, W) in [0, 1]; one image without the

@@ -30,7 +30,6 @@ import torch
 from tqdm import tqdm
 
 from lerobot.configs import parser
-from lerobot.configs.policies import PreTrainedConfig
 from lerobot.configs.train import TrainPipelineConfig
 
 from .configuration_deform_wm import DeformWMConfig
