@@ -57,10 +57,10 @@ def given(overrides) -> dict:
     return out
 
 
-def _apply(cfg, values: dict, stored: dict | None, prefix: str, source: str, flag: str) -> None:
+def _apply(cfg, values: dict, stored: dict | None, prefix: str, source: str, flag) -> None:
     for name, value in values.items():
         if not hasattr(cfg, name):
-            raise ValueError(f"{flag}{prefix}{name}: {type(cfg).__name__} has no field {name!r}")
+            raise ValueError(f"{flag(prefix + name)}: {type(cfg).__name__} has no field {name!r}")
         if isinstance(value, dict):
             _apply(getattr(cfg, name), value, (stored or {}).get(name), f"{prefix}{name}.", source, flag)
             continue
@@ -68,15 +68,16 @@ def _apply(cfg, values: dict, stored: dict | None, prefix: str, source: str, fla
         if stored is not None and name in stored and name not in IGNORED_SIM_FIELDS:
             if plain_dict({"v": value})["v"] != stored[name]:
                 raise ValueError(
-                    f"{flag}{prefix}{name}={value!r} contradicts the checkpoint's training simulator "
+                    f"{flag(prefix + name)}={value!r} contradicts the checkpoint's training simulator "
                     f"({source}: {prefix}{name}={stored[name]!r}); drop the flag to evaluate in that simulator")
         setattr(cfg, name, value)
 
 
 def load_settings(checkpoint_metas: list[dict] = (), goal_set: GoalSet | None = None, goals_where: str = "",
-                  overrides: dict | None = None, flag: str = "--") -> SimSettings:
+                  overrides: dict | None = None, flag=lambda dotted: f"--{dotted}") -> SimSettings:
     """checkpoint_metas: policies.deform_wm.simulator_meta.read_simulator_meta() of each checkpoint;
-    overrides: {"sim": {...}, "grip": {...}, "render": {...}} of explicitly given values only."""
+    overrides: {"sim": {...}, "grip": {...}, "render": {...}} of explicitly given values only;
+    flag: the command-line name of a dotted setting, for the error messages."""
     base, source = {}, "defaults"
     if checkpoint_metas:
         ref = checkpoint_metas[0]

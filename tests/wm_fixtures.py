@@ -11,12 +11,13 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import os
 from pathlib import Path
 
 import numpy as np
 import pytest
+
+from deform_dataset.config import GripConfig
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
@@ -27,9 +28,9 @@ FEATURES = {
     "observation.state": {"dtype": "float32", "shape": (5,), "names": ["x", "y", "z", "r", "gap"]},
     "action": {"dtype": "float32", "shape": (4,), "names": ["x", "y", "z", "r"]},
 }
-LOW = np.array([-0.06, -0.06, 0.0, -math.pi / 2], dtype=np.float32)
 TINY_SIM = dict(n_particles=1000, grid_size=32)  # the tiny simulator of every test that runs one
-HIGH = np.array([0.06, 0.06, 0.12, math.pi / 2], dtype=np.float32)
+# The gripper's workspace (deform_dataset.config.GripConfig), the action range the policy learns.
+LOW, HIGH = (np.array([r[i] for r in GripConfig().ranges.values()], dtype=np.float32) for i in (0, 1))
 
 
 def blob_image(x: float, y: float, z: float) -> np.ndarray:

@@ -36,7 +36,8 @@ class DeformGripEnv(gym.Env):
                                         f"(expected a checkpoint folder or a dataset root)")
             metas = [meta]
         given = {k: v for k, v in (sim_overrides or {}).items() if v is not None}
-        settings = load_settings(metas, self.goal_set, str(goals_path), {"sim": given}, flag="--env.")
+        settings = load_settings(metas, self.goal_set, str(goals_path), {"sim": given},
+                                 flag=lambda dotted: f"--env.{dotted.split('.')[-1]}")
         self.sim_cfg, self.grip_cfg, self.render_cfg = settings.sim, settings.grip, settings.render
         self.goal_spec = (goals_num, goals_min_grips, goals_max_grips)
         self.success_threshold = float(success_threshold)
