@@ -48,6 +48,12 @@ class DeformTrainConfig(TrainPipelineConfig):
     epochs: float | None = None  # None: DEFAULT_EPOCHS unless --steps is given
     save_freq: int | None = None  # None: one checkpoint per epoch (the curves are computed from them)
 
+    @classmethod
+    def from_pretrained(cls, *args, **kwargs) -> "DeformTrainConfig":
+        """--config_path (resume): the run's train_config.json, read exactly as lerobot-train reads it."""
+        plain = TrainPipelineConfig.from_pretrained(*args, **kwargs)
+        return cls(**{f.name: getattr(plain, f.name) for f in dataclasses.fields(TrainPipelineConfig) if f.init})
+
     def lerobot_config(self) -> TrainPipelineConfig:
         """The same settings as the plain TrainPipelineConfig lerobot-train runs on (and saves)."""
         return TrainPipelineConfig(**{f.name: getattr(self, f.name)
