@@ -38,7 +38,7 @@ import numpy as np
 
 from eval import report
 from eval.cards import update_model_card
-from eval.goals import GOAL_SEED_BASE, SUITE_NAMES, GoalSet, action_array, goal_suite, make_goal_set, plain_dict
+from eval.goals import GOAL_DEFAULTS, SUITE_NAMES, GoalSet, action_array, goal_suite, make_goal_set, plain_dict
 from eval.oracle import OracleArgs, oracle_plan
 from eval.metrics import SHAPE_METRICS
 from eval.rollout import GripExecutor, Rollout, score
@@ -56,10 +56,12 @@ class GoalsArgs:
     # A named goal suite (eval/goals.py): in_horizon (exactly --plan.horizon grips) | ood (4-6 grips)
     # | both (each into <output_dir>/<suite>/, plus quality.md pairing them). None: the spec below.
     suite: str | None = None
-    num: int | None = None  # None: 5, or SUITE_NUM with a suite (or the goal set's); must match --goals.path's
-    min_grips: int | None = None  # None: 4 (training episodes have 3 grips: 4-6 is out of distribution)
-    max_grips: int | None = None  # None: 6
-    seed_base: int | None = None  # None: GOAL_SEED_BASE; goal k uses seed seed_base + k
+    # None: eval.goals.GOAL_DEFAULTS (5 goals of 4-6 grips), or SUITE_NUM goals of the suite;
+    # given with --goals.path, it must match the set
+    num: int | None = None
+    min_grips: int | None = None
+    max_grips: int | None = None
+    seed_base: int | None = None  # goal k uses seed seed_base + k (held out from training's 0..E-1)
 
     def resolved(self, horizon: int) -> dict:
         if self.suite is not None:
@@ -69,8 +71,7 @@ class GoalsArgs:
             suite = goal_suite(self.suite, horizon)
             return {"num": SUITE_NUM if self.num is None else self.num, "min_grips": suite.min_grips,
                     "max_grips": suite.max_grips, "seed_base": suite.seed_base, "suite": suite.name}
-        defaults = {"num": 5, "min_grips": 4, "max_grips": 6, "seed_base": GOAL_SEED_BASE}
-        return {k: d if getattr(self, k) is None else getattr(self, k) for k, d in defaults.items()} | {"suite": None}
+        return {k: d if getattr(self, k) is None else getattr(self, k) for k, d in GOAL_DEFAULTS.items()} | {"suite": None}
 
 
 @dataclass

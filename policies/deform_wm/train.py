@@ -30,7 +30,6 @@ import torch
 from tqdm import tqdm
 
 from lerobot.configs import parser
-from lerobot.configs.policies import PreTrainedConfig
 from lerobot.configs.train import TrainPipelineConfig
 
 from .configuration_deform_wm import DeformWMConfig
@@ -48,6 +47,12 @@ class DeformTrainConfig(TrainPipelineConfig):
     steps: int | None = None  # None: from --epochs
     epochs: float | None = None  # None: DEFAULT_EPOCHS unless --steps is given
     save_freq: int | None = None  # None: one checkpoint per epoch (the curves are computed from them)
+
+    @classmethod
+    def from_pretrained(cls, *args, **kwargs) -> "DeformTrainConfig":
+        """--config_path (resume): the run's train_config.json, read exactly as lerobot-train reads it."""
+        plain = TrainPipelineConfig.from_pretrained(*args, **kwargs)
+        return cls(**{f.name: getattr(plain, f.name) for f in dataclasses.fields(TrainPipelineConfig) if f.init})
 
     def lerobot_config(self) -> TrainPipelineConfig:
         """The same settings as the plain TrainPipelineConfig lerobot-train runs on (and saves)."""
