@@ -23,7 +23,10 @@ def fill_dataset_card(template: str, cfg, counts: dict, command: str) -> str:
         "splits": json.dumps(splits(cfg)),
         "grips": cfg.grips,
         "grip_frames": counts["grip_frames"],
-        "control_frames": counts["control_frames"],
+        "frames_sibling": (f"Its sibling `<this folder>_frames` is the **control-rate** dataset of the same episodes "
+                           f"(every\nenv step, {counts['control_frames']} frames, {cfg.episode.fps} fps)." if cfg.frames else
+                           "No control-rate dataset was written with it (`--frames=false`): the control-rate column\n"
+                           "below describes what `deform-export` writes to `<this folder>_frames` by default."),
         "fps": cfg.episode.fps,
         "grip_fps": cfg.episode.grip_fps,
         "grip_steps": grip.steps,

@@ -132,6 +132,42 @@ class GripConfig:
     def steps(self) -> int:
         return self.close_steps + self.open_steps
 
+    def validate(self, sim: SimConfig) -> None:
+        """Before any work: a workspace inside the domain whose grips, and whose sampled grips, can
+        reach the cube (a workspace beside it would export grips that never touch the material)."""
+        flag = lambda name: f"--grip.{name}=[{getattr(self, name)[0]}, {getattr(self, name)[1]}]"
+        for name in ("x_range", "y_range", "z_range", "r_range", "sample_z_range"):
+            lo, hi = getattr(self, name)
+            if not (math.isfinite(lo) and math.isfinite(hi)):
+                raise ValueError(f"{flag(name)}: expected finite bounds")
+            if lo > hi:
+                raise ValueError(f"{flag(name)} is inverted: expected [low, high] with low <= high")
+        wall, half = 0.5 - 3 * sim.dx, sim.cube_size / 2  # the side walls' boundary cells; the cube's half-width
+        for name in ("x_range", "y_range"):
+            lo, hi = getattr(self, name)
+            if lo < -wall or hi > wall:
+                raise ValueError(f"{flag(name)} leaves the simulation domain: expected within [{-wall:.4g}, {wall:.4g}] m")
+            if hi < -half or lo > half:
+                raise ValueError(f"{flag(name)} never reaches the material: the cube spans [{-half:.4g}, {half:.4g}] m "
+                                 "around the origin; the grip midpoint must be able to lie over it")
+        top = 1 - sim.floor_height - 3 * sim.dx - self.finger_length
+        if self.z_range[0] < 0 or self.z_range[1] > top:
+            raise ValueError(f"{flag('z_range')} leaves the simulation domain: expected fingertip heights within "
+                             f"[0, {top:.4g}] m (the floor, and the domain's top minus the {self.finger_length} m fingers)")
+        lo, hi = self.sample_z_range
+        if lo < self.z_range[0] or hi > self.z_range[1]:
+            raise ValueError(f"{flag('sample_z_range')} is not inside {flag('z_range')}: grips would be refused")
+        if lo >= sim.cube_size:
+            raise ValueError(f"{flag('sample_z_range')} never reaches the material: the fingertips must go below "
+                             f"the cube's top at {sim.cube_size} m")
+        if not (math.isfinite(self.sample_xy_std) and self.sample_xy_std >= 0):
+            raise ValueError(f"--grip.sample_xy_std={self.sample_xy_std}: expected a finite value >= 0 m")
+        if self.finger_radius <= 0 or self.closed_gap <= 2 * self.finger_radius:
+            raise ValueError(f"--grip.closed_gap={self.closed_gap}, --grip.finger_radius={self.finger_radius}: "
+                             "expected a radius > 0 and closed fingers apart (closed_gap > 2 x radius)")
+        if self.close_steps < 1 or self.open_steps < 1:
+            raise ValueError(f"--grip.close_steps={self.close_steps}, --grip.open_steps={self.open_steps}: expected >= 1")
+
     @property
     def ranges(self) -> dict[str, tuple[float, float]]:
         return {"x": self.x_range, "y": self.y_range, "z": self.z_range, "r": self.r_range}

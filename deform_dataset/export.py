@@ -10,6 +10,7 @@ so re-running the same command after an interruption resumes instead of starting
 from __future__ import annotations
 
 import dataclasses
+import errno
 import json
 import logging
 import multiprocessing as mp
@@ -20,12 +21,13 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import draccus
 import numpy as np
 from tqdm import tqdm
 
+from deform_dataset.cli import parse, run_main
 from deform_dataset.config import EpisodeConfig, GripConfig, RenderConfig, SimConfig
 from deform_dataset.episodes import ACTION_NAMES, STATE_NAMES, Episode
+from deform_dataset.terminal import chatter_to
 
 TASK = "squeeze the plasticine cube"
 IMAGE_KEY = "observation.images.top"
@@ -60,6 +62,7 @@ class ExportConfig:
 
     def validate(self) -> None:
         self.sim.validate()
+        self.grip.validate(self.sim)
         if self.episodes < 1:
             raise ValueError(f"--episodes={self.episodes}: expected >= 1")
         if not 0 <= self.val_episodes < self.episodes:
@@ -116,7 +119,11 @@ def _simulate(args: tuple[ExportConfig, int, Path]) -> int:
         _SIM = PlasticineSim(cfg.sim, cfg.grip, cfg.render)
     episode = simulate_episode(_SIM, cfg.seed + index, cfg.grips, cfg.render, where=f"episode {index}")
     tmp = path.with_suffix(".tmp.npz")
-    np.savez(tmp, **episode.arrays())
+    try:
+        np.savez(tmp, **episode.arrays())
+    except BaseException:
+        tmp.unlink(missing_ok=True)  # a full disk or Ctrl-C mid-write leaves no partial file
+        raise
     os.replace(tmp, path)  # a cached episode is complete or absent
     return index
 
@@ -124,7 +131,7 @@ def _simulate(args: tuple[ExportConfig, int, Path]) -> int:
 def simulate_all(cfg: ExportConfig, cache: Path) -> None:
     todo = [i for i in range(cfg.episodes) if not episode_file(cache, i).exists()]
     if len(todo) < cfg.episodes:
-        print(f"resuming: {cfg.episodes - len(todo)} of {cfg.episodes} episodes already simulated in {cache}")
+        print(f"resuming: {cfg.episodes - len(todo)} of {cfg.episodes} episodes already simulated in {cache}", file=sys.stderr)
     jobs = [(cfg, i, episode_file(cache, i)) for i in todo]
     bar = tqdm(total=len(jobs), desc="simulating episodes", unit="ep")
     if cfg.workers == 1 or len(jobs) <= 1:
@@ -190,6 +197,31 @@ def write_card(cfg: ExportConfig, root: Path, counts: dict, command: str) -> Non
     (root / "README.md").write_text(fill_dataset_card(CARD_TEMPLATE.read_text(), cfg, counts, command))
 
 
+# ---- disk space ---------------------------------------------------------------------------------
+def bytes_needed(cfg: ExportConfig, episodes_to_simulate: int) -> int:
+    """About what the export still writes: the uncompressed episode cache (control-rate images
+    dominate) plus the particle sidecar; the videos are small. 10% of slack."""
+    frames = cfg.grips * cfg.grip.steps + 1
+    image = cfg.render.out_size ** 2 * 3
+    particles = (cfg.grips + 1) * cfg.sim.n_particles * 3 * 4
+    cache = frames * (image + 5 * 4) + particles
+    return int(1.1 * (episodes_to_simulate * cache + cfg.episodes * (particles + (cfg.grips + 1) * image)))
+
+
+def disk_full(cfg: ExportConfig, folder: Path, todo: int) -> OSError:
+    free = shutil.disk_usage(folder).free
+    return OSError(f"--root={cfg.root}: not enough disk space in {folder}: the export needs about "
+                   f"{bytes_needed(cfg, todo) / 1e9:.2f} GB, {free / 1e9:.2f} GB free; free some space "
+                   "and re-run the same command (simulated episodes are kept)")
+
+
+def _existing_parent(path: Path) -> Path:
+    path = path.absolute()
+    while not path.exists():
+        path = path.parent
+    return path
+
+
 # ---- the command ------------------------------------------------------------------------------
 def check_target(path: Path, overwrite: bool, flag_hint: str) -> None:
     if path.exists() and not path.is_dir():
@@ -203,8 +235,12 @@ def export(cfg: ExportConfig, command: str = "deform-export") -> dict:
     cfg.validate()
     cfg.root = Path(cfg.root)
     check_target(cfg.root, cfg.overwrite, "--root")
-    if cfg.frames:
-        check_target(cfg.frames_root, cfg.overwrite, "--root (its control-rate sibling)")
+    # Checked with --frames=false too: an older control-rate sibling would sit beside the new export
+    # looking like part of it; with --overwrite=true it is removed when the new export is installed.
+    check_target(cfg.frames_root, cfg.overwrite, "--root (its control-rate sibling)")
+    cached = len(list((cfg.staging / "episodes").glob("episode_*.npz"))) if cfg.staging.is_dir() else 0
+    if shutil.disk_usage(_existing_parent(cfg.staging)).free < bytes_needed(cfg, max(cfg.episodes - cached, 0)):
+        raise disk_full(cfg, _existing_parent(cfg.staging), cfg.episodes - cached)
     start = time.time()
     staging = cfg.staging
     try:
@@ -221,18 +257,30 @@ def export(cfg: ExportConfig, command: str = "deform-export") -> dict:
         staging.mkdir(parents=True)
     fingerprint_path.write_text(fingerprint)
     cache.mkdir(exist_ok=True)
-    simulate_all(cfg, cache)
-
     grip_out, frames_out = staging / "grip", staging / "frames"
-    for stale in (grip_out, frames_out):  # a previous write that did not finish: redo it
-        if stale.exists():
-            shutil.rmtree(stale)
-    counts = write_datasets(cfg, cache, grip_out, frames_out if cfg.frames else None)
-    write_card(cfg, grip_out, counts, command)
+    try:
+        # Library chatter (SVT-AV1, FFmpeg, Taichi, HF datasets) goes to a log kept with the staging
+        # folder on failure; the terminal shows one progress bar per stage.
+        with chatter_to(staging / "export.log"):
+            simulate_all(cfg, cache)
+            for stale in (grip_out, frames_out):  # a previous write that did not finish: redo it
+                if stale.exists():
+                    shutil.rmtree(stale)
+            counts = write_datasets(cfg, cache, grip_out, frames_out if cfg.frames else None)
+            write_card(cfg, grip_out, counts, command)
+    except BaseException as e:
+        for partial in (grip_out, frames_out):  # half-written datasets: redone on the next run anyway
+            shutil.rmtree(partial, ignore_errors=True)
+        if isinstance(e, OSError) and e.errno == errno.ENOSPC:
+            todo = cfg.episodes - len(list(cache.glob("episode_*.npz")))
+            raise disk_full(cfg, staging, todo) from e
+        raise
 
     # Install: the frames dataset first, the grip-level dataset (the one training reads) last.
     for out, target in ((frames_out, cfg.frames_root), (grip_out, cfg.root)):
         if not out.exists():
+            if target == cfg.frames_root and target.exists():  # --frames=false: the older one is stale
+                shutil.rmtree(target)
             continue
         if target.exists():
             shutil.rmtree(target)
@@ -246,12 +294,17 @@ def export(cfg: ExportConfig, command: str = "deform-export") -> dict:
 
 def main() -> None:
     logging.basicConfig(level=logging.WARNING)
-    cfg = draccus.parse(config_class=ExportConfig, args=sys.argv[1:])
-    command = " ".join(["deform-export", *sys.argv[1:]])
-    try:
-        summary = export(cfg, command)
-    except (ValueError, FileExistsError, PermissionError, RuntimeError) as e:
-        raise SystemExit(f"deform-export: error: {e}") from None
+    run_main("deform-export", _main, sys.argv[1:])
+
+
+def _main(argv: list[str]) -> None:
+    if argv and (argv[0] == "--verify" or argv[0].startswith("--verify=")):
+        from deform_dataset.verify import verify_cli
+
+        return verify_cli(argv)
+    cfg = parse(ExportConfig, argv)
+    command = " ".join(["deform-export", *argv])
+    summary = export(cfg, command)
     print(f"\nexported {summary['episodes']} episodes in {summary['wall_time_s']} s")
     print(f"  grip-level dataset:   {summary['root']} ({summary['grip_frames']} frames)")
     if summary["frames_root"]:

@@ -194,6 +194,7 @@ def resolve_sim_settings(args: EvalConfig, flags: set[str], dataset_sims: list[d
             setattr(cfg, name, value)
         out[part] = cfg
     out["sim"].validate()
+    out["grip"].validate(out["sim"])
     return out["sim"], out["grip"], out["render"], source
 
 
