@@ -26,11 +26,11 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import draccus
 import numpy as np
 
 from deform_dataset.config import GripConfig, RenderConfig, SimConfig
 from eval import report
+from policies import cli
 from eval.cards import update_model_card
 from eval.goals import GOAL_SEED_BASE, IGNORED_SIM_FIELDS, GoalSet, action_array, config_diff, make_goal_set, plain_dict
 from eval.metrics import SHAPE_METRICS
@@ -102,8 +102,10 @@ def resolve_checkpoint(path: str) -> Path:
 def load_policy(ckpt: Path, args: EvalConfig):
     import torch
 
+    from policies.deform_wm.files import check_safetensors
     from policies.deform_wm.modeling_deform_wm import DeformWMPolicy
 
+    check_safetensors(ckpt / "model.safetensors")
     policy = DeformWMPolicy.from_pretrained(ckpt)
     policy.to(args.policy.device).eval()
     c, p = policy.config, args.plan
@@ -404,7 +406,7 @@ def parse_args(argv: list[str]) -> tuple[EvalConfig, set[str]]:
     # Several --policy.path flags -> one comma-separated value (draccus keeps only the last).
     paths = [a.split("=", 1)[1] for a in argv if a.startswith("--policy.path=")]
     argv = [a for a in argv if not a.startswith("--policy.path=")] + ([f"--policy.path={','.join(paths)}"] if paths else [])
-    return draccus.parse(EvalConfig, args=argv), explicit_flags(argv)
+    return cli.parse(EvalConfig, argv), explicit_flags(argv)
 
 
 def run_cli(argv: list[str]) -> dict:
@@ -419,7 +421,10 @@ def run_cli(argv: list[str]) -> dict:
 
 
 def main() -> None:
-    run_cli(sys.argv[1:])
+    from deform_dataset.sim import SimulationError
+
+    cli.run_main("deform-eval", run_cli, sys.argv[1:], user_errors=(*cli.USER_ERRORS, SimulationError),
+                 interrupted="interrupted; no results were written, re-run the command")
 
 
 if __name__ == "__main__":

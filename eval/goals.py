@@ -109,8 +109,13 @@ class GoalSet:
             path = folder / f"goal_{k}.npz"
             if not path.is_file():
                 raise FileNotFoundError(f"{path}: missing (goals.json lists {meta['num_goals']} goals)")
-            with np.load(path) as z:
-                g = Goal(k, int(z["seed"]), z["image_224"], z["image_512"], z["particles"], z["actions"])
+            try:
+                with np.load(path) as z:
+                    g = Goal(k, int(z["seed"]), z["image_224"], z["image_512"], z["particles"], z["actions"])
+            except Exception as e:  # noqa: BLE001 - zipfile, pickle, OSError, KeyError: all a broken file
+                raise ValueError(f"{path}: not a readable goal file ({type(e).__name__}: {e}); expected a .npz with "
+                                 "seed, image_224, image_512, particles, actions. Make a new goal set "
+                                 "(omit --goals.path)") from None
             if g.seed != seed:
                 raise ValueError(f"{path}: seed={g.seed}, but goals.json says {seed}")
             if g.particles.shape != (meta["n_particles"], 3):

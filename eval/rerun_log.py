@@ -11,8 +11,9 @@ Entity layout, per method and goal (`<m>` is the method name made path-safe):
     <m>/goal_<k>/plan/grip_<j>/cem_cost       best CEM cost per iteration on the `cem_iter` timeline
     <m>/goal_<k>/plan/cem_cost_by_iter        the same curve as a bar chart at grip j (the grip it planned)
 Timelines: `grip` (0 before the first grip, j after grip j) and `cem_iter`.
+The blueprint has a tab per goal with the methods side by side (see build_blueprint).
 The file is flushed after every rollout, so an interrupted run keeps what it finished.
-Open it with `rerun rollouts.rrd`.
+Open it with `rerun --bind 127.0.0.1 rollouts.rrd` (the viewer listens on 0.0.0.0 otherwise).
 """
 
 from __future__ import annotations
@@ -29,7 +30,8 @@ GOAL_RGB = (60, 120, 235)
 FINGER_RGB = (160, 160, 170)
 ACTION_NAMES = ["x", "y", "z", "r"]
 ACTION_COLORS = [(230, 80, 80), (80, 200, 80), (80, 140, 240), (220, 180, 60)]
-METRIC_STYLE = {"chamfer_l2": (235, 190, 40), "chamfer_sq": (120, 200, 240), "image_mse": (220, 100, 200)}
+METRIC_PLOTS = ("chamfer_l2", "chamfer_sq", "image_mse")  # one plot each, a line per method
+METHOD_COLORS = [(235, 190, 40), (120, 200, 240), (220, 100, 200), (120, 220, 120), (240, 130, 60), (180, 180, 180)]
 
 
 def entity_name(method: str) -> str:
@@ -38,21 +40,26 @@ def entity_name(method: str) -> str:
 
 
 def build_blueprint(methods: list[str], num_goals: int) -> rrb.Blueprint:
-    """One tab per method; one row per goal: goal image, camera, 3D scene, metric and action plots."""
+    """One tab per goal with the methods side by side, so a rollout is seen large at any goal count:
+    a column per method (camera image over the 3D scene) beside the goal; below, one plot per metric
+    with a line per method (each metric on its own axis: chamfer_sq ~1e-4 is flat on chamfer_l2's
+    ~1e-2), and each method's actions and CEM costs."""
     tabs = []
-    for m in methods:
-        rows = []
-        for k in range(num_goals):
-            o = f"{entity_name(m)}/goal_{k}"
-            rows.append(rrb.Horizontal(
-                rrb.Spatial2DView(origin=f"{o}/goal_image", name=f"goal {k}"),
-                rrb.Spatial2DView(origin=f"{o}/camera", name=f"achieved {k}"),
-                rrb.Spatial3DView(origin=f"{o}/world", name=f"particles {k} (yellow achieved, blue goal)"),
-                rrb.TimeSeriesView(origin=f"{o}/metrics", name=f"metrics {k}"),
-                rrb.TimeSeriesView(origin=f"{o}/action", name=f"action {k}"),
-                rrb.BarChartView(origin=f"{o}/plan/cem_cost_by_iter", name=f"CEM best cost per iteration {k}"),
-            ))
-        tabs.append(rrb.Vertical(*rows, name=m))
+    for k in range(num_goals):
+        roots = [f"{entity_name(m)}/goal_{k}" for m in methods]
+        goal = rrb.Vertical(rrb.Spatial2DView(origin=f"{roots[0]}/goal_image", name=f"goal {k}"),
+                            rrb.Spatial3DView(origin=f"{roots[0]}/world", contents=["+ $origin/goal_particles"],
+                                              name="goal particles"), name=f"goal {k}")
+        columns = [rrb.Vertical(rrb.Spatial2DView(origin=f"{r}/camera", name=m),
+                                rrb.Spatial3DView(origin=f"{r}/world", name=f"{m} (yellow) vs goal (blue)"), name=m)
+                   for m, r in zip(methods, roots, strict=True)]
+        metrics = [rrb.TimeSeriesView(origin="/", contents=[f"+ /{r}/metrics/{name}" for r in roots], name=name)
+                   for name in METRIC_PLOTS]
+        plans = rrb.Tabs(*[rrb.TimeSeriesView(origin=f"{r}/action", name=f"action {m}") for m, r in zip(methods, roots)],
+                         *[rrb.BarChartView(origin=f"{r}/plan/cem_cost_by_iter", name=f"CEM cost {m}")
+                           for m, r in zip(methods, roots)])
+        tabs.append(rrb.Vertical(rrb.Horizontal(goal, *columns), rrb.Horizontal(*metrics, plans),
+                                 row_shares=[3, 1], name=f"goal {k}"))
     return rrb.Blueprint(rrb.Tabs(*tabs), collapse_panels=True)
 
 
@@ -64,6 +71,7 @@ class RolloutRecorder:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.jpeg_quality = jpeg_quality
+        self.methods = list(methods)
         # The same particle identities for goal and achieved: the 3D overlay compares like with like.
         rng = np.random.default_rng(0)
         self.subset = np.sort(rng.choice(n_particles, size=min(max_points, n_particles), replace=False))
@@ -92,8 +100,9 @@ class RolloutRecorder:
         rec.log(f"{root}/world/goal_particles",
                 rr.Points3D(self._points(goal_particles), colors=GOAL_RGB, radii=0.0015), static=True)
         rec.log(f"{root}/action", rr.SeriesLines(names=ACTION_NAMES, colors=ACTION_COLORS), static=True)
-        for name, colour in METRIC_STYLE.items():  # the same colour for a metric in every plot
-            rec.log(f"{root}/metrics/{name}", rr.SeriesLines(names=[name], colors=[colour]), static=True)
+        colour = METHOD_COLORS[self.methods.index(method) % len(METHOD_COLORS)]  # the same in every plot
+        for name in METRIC_PLOTS:
+            rec.log(f"{root}/metrics/{name}", rr.SeriesLines(names=[method], colors=[colour]), static=True)
         self._log_state(root, start_image, start_particles, None, metrics)
         return root
 

@@ -103,7 +103,7 @@ def user_message(e: BaseException, user_errors=USER_ERRORS) -> str | None:
 
 
 def run_main(prog: str, fn: Callable[[list[str]], object], argv: list[str] | None = None,
-             user_errors=USER_ERRORS) -> None:
+             user_errors=USER_ERRORS, interrupted: str = INTERRUPTED) -> None:
     argv = list(sys.argv[1:] if argv is None else argv)
     debug = os.environ.get("DEFORM_DEBUG", "") not in ("", "0", "false")
     for tok in [t for t in argv if t == "--debug" or t.startswith("--debug=")]:
@@ -114,7 +114,7 @@ def run_main(prog: str, fn: Callable[[list[str]], object], argv: list[str] | Non
     except KeyboardInterrupt:
         if debug:
             raise
-        print(f"\n{prog}: {INTERRUPTED}", file=sys.stderr)
+        print(f"\n{prog}: {interrupted}", file=sys.stderr)
         raise SystemExit(130) from None
     except Exception as e:
         msg = None if debug else user_message(e, user_errors)

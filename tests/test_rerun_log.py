@@ -105,15 +105,69 @@ def count_colours(png: Path) -> int:
 @pytest.mark.skipif(not glob.glob("/usr/share/vulkan/icd.d/lvp_icd*.json"),
                     reason="needs Mesa's lavapipe Vulkan driver (Debian: apt-get install mesa-vulkan-drivers)")
 def test_headless_screenshot_not_blank(recording, tmp_path):
-    shot = tmp_path / "shot.png"
-    env = dict(os.environ, WGPU_BACKEND="vulkan")
-    subprocess.run([str(RERUN_BIN), "--bind", "127.0.0.1", "--port", "auto", "--headless", "--window-size", "1280x800",
-                    "--screenshot-to", str(shot), str(recording)], env=env, cwd=tmp_path, timeout=120,
-                   capture_output=True, check=True)
-    assert shot.is_file(), "the viewer exited without writing the screenshot"
-    n = count_colours(shot)
+    n = headless_screenshot_colours(recording, tmp_path / "shot.png")
     assert n > 5000, f"screenshot has only {n} distinct colours: a blank UI, not the recording"
+
+
+def headless_screenshot_colours(rrd: Path, shot: Path, timeout_s: float = 100) -> int:
+    """A headless viewer on 127.0.0.1 screenshotted until the recording shows. `--screenshot-to`
+    shoots at a fixed moment, before a loaded machine has read the file: a blank UI, by chance."""
+    import socket
+    import time
+
+    from rerun.experimental import ViewerClient
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    viewer = subprocess.Popen([str(RERUN_BIN), "--bind", "127.0.0.1", "--port", str(port), "--headless",
+                               "--window-size", "1280x800", str(rrd)], env=dict(os.environ, WGPU_BACKEND="vulkan"),
+                              cwd=shot.parent, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    n, deadline = 0, time.monotonic() + timeout_s
+    try:
+        while n <= 5000 and time.monotonic() < deadline:
+            time.sleep(3)
+            try:
+                ViewerClient.connect(f"rerun+http://127.0.0.1:{port}/proxy").save_screenshot(str(shot))
+            except Exception:  # noqa: BLE001 - the viewer is not listening yet
+                continue
+            for _ in range(20):
+                if shot.is_file() and shot.stat().st_size:
+                    break
+                time.sleep(0.5)
+            try:
+                n = count_colours(shot)
+            except (OSError, ValueError, SyntaxError):  # not written (completely) yet
+                n = 0
+    finally:
+        viewer.terminate()
+        viewer.wait(10)
+    return n
 
 
 def test_rerun_bin_exists():
     assert RERUN_BIN.is_file() or shutil.which("rerun")
+
+
+def views(item):
+    """Every view under a blueprint container."""
+    if hasattr(item, "origin"):
+        return [item]
+    return [v for c in item.contents for v in views(c)]
+
+
+def test_blueprint_one_goal_per_tab_and_each_metric_on_its_own_axis():
+    from eval.rerun_log import METRIC_PLOTS, build_blueprint
+
+    methods = ["deform_wm[learned]", "noop", "random", "replay"]
+    tabs = build_blueprint(methods, 12).root_container.contents
+    assert [t.name for t in tabs] == [f"goal {k}" for k in range(12)]  # one rollout per method, seen large
+    for k, tab in enumerate(tabs):
+        vs = views(tab)
+        cameras = [v.origin for v in vs if type(v).__name__ == "Spatial2DView" and str(v.origin).endswith("/camera")]
+        assert cameras == [f"{entity_name(m)}/goal_{k}/camera" for m in methods]  # side by side
+        assert all(f"goal_{k}/" in str(v.origin) or str(v.origin) == "/" for v in vs)  # nothing of other goals
+        plots = [v for v in vs if type(v).__name__ == "TimeSeriesView" and "metrics" in str(v.contents)]
+        for plot, metric in zip(plots, METRIC_PLOTS, strict=True):
+            assert all(str(c).endswith(f"/metrics/{metric}") for c in plot.contents), plot.contents  # one metric a plot
+            assert len(plot.contents) == len(methods)

@@ -167,7 +167,11 @@ def load_dinov2_weights(encoder: DinoV2Encoder, path: str | Path | None) -> None
     path = Path(path).expanduser()
     if not path.is_file():
         raise FileNotFoundError(f"DINOv2 weights file not found: {path} (policy.encoder_weights)")
-    state = torch.load(path, map_location="cpu", weights_only=True)
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # noqa: BLE001 - UnpicklingError, RuntimeError (bad zip), EOFError, ...
+        raise ValueError(f"{path} is not a PyTorch checkpoint ({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}); "
+                         "expected the official dinov2_vits14_pretrain.pth (policy.encoder_weights)") from None
     if isinstance(state, dict) and "model" in state and isinstance(state["model"], dict):
         state = state["model"]
     expected = encoder.state_dict()

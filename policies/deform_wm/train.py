@@ -67,7 +67,7 @@ def split_episodes(root: Path, split: str) -> list[int]:
         raise FileNotFoundError(f"{info_path} not found (--dataset.root={root})")
     splits = json.loads(info_path.read_text()).get("splits") or {}
     if split not in splits:
-        raise KeyError(f"{info_path}: no {split!r} split in 'splits'={splits}")
+        raise ValueError(f"{info_path}: no {split!r} split in 'splits'={splits}")
     episodes = []
     for part in str(splits[split]).split(","):
         a, b = part.split(":")
@@ -135,7 +135,7 @@ class CurveRecorder:
         root = cfg.dataset.root
         try:
             episodes = split_episodes(Path(root), "val") if root else []
-        except KeyError:
+        except ValueError:
             episodes = []
         if not episodes:
             logging.warning("deform-train: no 'val' split in meta/info.json: no validation curve")
@@ -250,10 +250,34 @@ def write_model_card(pretrained_dir: Path, cfg, curves: dict, facts: dict) -> Pa
 
 
 def main(argv: list[str] | None = None) -> None:
+    from policies.cli import run_main
+
+    run_main("deform-train", train_cli, sys.argv[1:] if argv is None else argv,
+             interrupted="interrupted; resume from the last checkpoint with --config_path=OUTPUT_DIR/checkpoints/"
+                         "last/pretrained_model/train_config.json --resume=true")
+
+
+def train_cli(argv: list[str]) -> None:
+    from lerobot.configs.train import TrainPipelineConfig
     from lerobot.scripts import lerobot_train
     from lerobot.utils.import_utils import register_third_party_plugins
 
-    argv, facts = prepare_argv(sys.argv[1:] if argv is None else argv)
+    from policies.cli import check_flags, flag_names, parse
+    from policies.deform_wm.files import check_dataset_files
+
+    if _flag(argv, "dataset.root") is not None:  # a broken file is named here, not deep inside LeRobot
+        check_dataset_files(Path(_flag(argv, "dataset.root")))
+    argv, facts = prepare_argv(argv)
+    if _flag(argv, "config_path") is None:
+        check_flags(argv, flag_names(TrainPipelineConfig, argv), extra=("config_path",))
+    if _flag(argv, "policy.type") == "deform_wm" and _flag(argv, "policy.path") is None:
+        # The policy's own checks first: through lerobot's parser a refusal in DeformWMConfig only
+        # reads "Could not decode the value into any of the given types".
+        from policies.deform_wm.configuration_deform_wm import DeformWMConfig
+
+        lerobot_only = ("--policy.type=", "--policy.discover_packages_path=")
+        parse(DeformWMConfig, ["--" + a[len("--policy."):] for a in argv
+                               if a.startswith("--policy.") and not a.startswith(lerobot_only)])
     rec = CurveRecorder(facts)
     original_update, original_make = lerobot_train.update_policy, lerobot_train.make_train_eval_datasets
     lerobot_train.update_policy = rec.update_policy(original_update)
