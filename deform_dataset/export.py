@@ -271,7 +271,8 @@ def export(cfg: ExportConfig, command: str = "deform-export") -> dict:
     except BaseException as e:
         for partial in (grip_out, frames_out):  # half-written datasets: redone on the next run anyway
             shutil.rmtree(partial, ignore_errors=True)
-        if isinstance(e, OSError) and e.errno == errno.ENOSPC:
+        # pyarrow and the video encoder report a full disk in their own words, without errno.
+        if getattr(e, "errno", None) == errno.ENOSPC or "No space left on device" in str(e):
             todo = cfg.episodes - len(list(cache.glob("episode_*.npz")))
             raise disk_full(cfg, staging, todo) from e
         raise
@@ -310,7 +311,9 @@ def _main(argv: list[str]) -> None:
     if summary["frames_root"]:
         print(f"  control-rate dataset: {summary['frames_root']} ({summary['control_frames']} frames)")
     print(f"  particles:            {summary['root']}/particles/episode_XXXXXX.npz")
-    print(f"look at it: lerobot-dataset-viz --repo-id {cfg.repo_id} --root {summary['root']} --episode-index 0")
+    viz = Path(f"{summary['root']}_viz") / f"{cfg.repo_id.replace('/', '_')}_episode_0.rrd"
+    print(f"look at it (with .venv/bin on PATH): lerobot-dataset-viz --repo-id {cfg.repo_id} --root {summary['root']} "
+          f"--episode-index 0 --save 1 --output-dir {viz.parent} && rerun --bind 127.0.0.1 {viz}")
 
 
 if __name__ == "__main__":

@@ -416,7 +416,7 @@ def run_cli(argv: list[str]) -> dict:
     results = run(args, flags)
     print(report.results_table(results))
     print(f"wrote {Path(args.output_dir).resolve()}/results.{{json,md,png}} and rollouts.rrd "
-          f"({results['wall_time_s']:.0f} s); open the recording with: rerun {Path(args.output_dir) / 'rollouts.rrd'}")
+          f"({results['wall_time_s']:.0f} s); open the recording with: rerun --bind 127.0.0.1 {Path(args.output_dir) / 'rollouts.rrd'}")
     return results
 
 

@@ -32,7 +32,7 @@ demo finished in $(( $(date +%s) - start )) s. Look at:
   $OUT/eval/results.md          goal-reaching table (paper's Table 1 layout + baselines)
   $OUT/eval/results.png         goal vs achieved per goal and method, Chamfer bar chart
   $OUT/train/loss_curves.png    train / validation MSE per epoch
-  $OUT/eval/rollouts.rrd        every rollout:  $BIN/rerun $OUT/eval/rollouts.rrd
+  $OUT/eval/rollouts.rrd        every rollout:  $BIN/rerun --bind 127.0.0.1 $OUT/eval/rollouts.rrd
   $OUT/dataset                  the LeRobot dataset (card: $OUT/dataset/README.md)
   $OUT/train/checkpoints/last/pretrained_model   the checkpoint (model card: README.md)
 MSG

@@ -1,6 +1,7 @@
 """deform-export end to end through the real LeRobotDataset, on a tiny configuration."""
 
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -69,14 +70,22 @@ def test_card_and_simulator_metadata(exported):
     assert meta["export"]["sim"]["n_particles"] == 1000
 
 
-def test_lerobot_dataset_viz_saves_a_recording(exported, tmp_path):
+def test_readme_viz_commands_work_from_a_clone(exported, tmp_path):
+    """The README's lerobot-dataset-viz command, run as written (venv's bin on PATH, headless --save
+    form), writes the recording its `rerun --bind 127.0.0.1 ...` line opens."""
     cfg, _ = exported
-    viz = Path(sys.executable).with_name("lerobot-dataset-viz")
-    subprocess.run([str(viz), "--repo-id", "local/tiny", "--root", str(cfg.root), "--episode-index", "0",
-                    "--save", "1", "--output-dir", str(tmp_path), "--num-workers", "0"],
-                   check=True, capture_output=True, timeout=300)
-    rrds = list(tmp_path.glob("*.rrd"))
-    assert rrds and rrds[0].stat().st_size > 10_000
+    lines = (REPO / "README.md").read_text().splitlines()
+    path_line = next(ln for ln in lines if ln.startswith("export PATH=") and ".venv/bin" in ln)
+    viz = next(ln for ln in lines if ln.startswith("lerobot-dataset-viz "))
+    view = next(ln for ln in lines if ln.startswith("rerun --bind 127.0.0.1 ") and "viz" in ln)
+    subst = lambda ln: (ln.replace("local/plasticine_grips", "local/tiny").replace("outputs/datasets/plasticine_grips", str(cfg.root))
+                        .replace("local_plasticine_grips", "local_tiny").replace("outputs/viz", str(tmp_path / "viz")))
+    env = {k: v for k, v in os.environ.items() if k != "VIRTUAL_ENV"} | {"PATH": "/usr/bin:/bin"}
+    proc = subprocess.run(["bash", "-c", f"{path_line}\n{subst(viz)} --num-workers 0"], cwd=REPO, env=env,
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    rrd = Path(subst(view).split()[-1])
+    assert rrd.is_file() and rrd.stat().st_size > 10_000
 
 
 def test_two_workers_give_the_same_bytes_as_one(exported, tmp_path):

@@ -110,6 +110,7 @@ def test_full_disk_is_one_line_with_the_space_needed_and_leaves_no_partial_file(
         export(cfg)
     assert "\n" not in str(e.value)
     assert not list(tmp_path.rglob("*.tmp.npz")) and not cfg.root.exists()
+    assert (cfg.staging / "export.log").is_file()  # the library output of the failed run is kept
     monkeypatch.undo()
     # Checked before any work, too: nothing is simulated when the space is not there.
     monkeypatch.setattr(ex.shutil, "disk_usage", lambda p: shutil._ntuple_diskusage(10**12, 10**12 - 1000, 1000))
