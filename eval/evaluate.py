@@ -33,10 +33,10 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import draccus
 import numpy as np
 
 from eval import report
+from policies import cli
 from eval.cards import update_model_card
 from eval.goals import GOAL_DEFAULTS, SUITE_NAMES, GoalSet, action_array, goal_suite, make_goal_set, plain_dict
 from eval.oracle import OracleArgs, oracle_plan
@@ -180,9 +180,11 @@ def check_numeric_flags(args: EvalConfig) -> None:
 def load_policy(ckpt: Path, args: EvalConfig):
     import torch
 
+    from policies.deform_wm.files import check_safetensors
     from policies.deform_wm.modeling_deform_wm import DeformWMPolicy
     from policies.deform_wm.simulator_meta import CHECKPOINT_SIM_FILE
 
+    check_safetensors(ckpt / "model.safetensors")
     policy = DeformWMPolicy.from_pretrained(ckpt)
     if policy.simulator_meta is None:
         raise FileNotFoundError(
@@ -543,7 +545,7 @@ def parse_args(argv: list[str]) -> EvalConfig:
     # Several --policy.path flags -> one comma-separated value (draccus keeps only the last).
     paths = [a.split("=", 1)[1] for a in argv if a.startswith("--policy.path=")]
     argv = [a for a in argv if not a.startswith("--policy.path=")] + ([f"--policy.path={','.join(paths)}"] if paths else [])
-    return draccus.parse(EvalConfig, args=argv)
+    return cli.parse(EvalConfig, argv)
 
 
 def run_suites(args: EvalConfig) -> dict:
@@ -577,12 +579,15 @@ def run_cli(argv: list[str]) -> dict:
     results = run(args)
     print(report.results_table(results))
     print(f"wrote {Path(args.output_dir).resolve()}/results.{{json,md,png}} and rollouts.rrd "
-          f"({results['wall_time_s']:.0f} s); open the recording with: rerun {Path(args.output_dir) / 'rollouts.rrd'}")
+          f"({results['wall_time_s']:.0f} s); open the recording with: rerun --bind 127.0.0.1 {Path(args.output_dir) / 'rollouts.rrd'}")
     return results
 
 
 def main() -> None:
-    run_cli(sys.argv[1:])
+    from deform_dataset.sim import SimulationError
+
+    cli.run_main("deform-eval", run_cli, sys.argv[1:], user_errors=(*cli.USER_ERRORS, SimulationError),
+                 interrupted="interrupted; no results were written, re-run the command")
 
 
 if __name__ == "__main__":

@@ -98,6 +98,7 @@ def load_settings(checkpoint_metas: list[dict] = (), goal_set: GoalSet | None = 
         _apply(cfgs[part], (overrides or {}).get(part, {}), stored, f"{part}.", source, flag)
     settings = SimSettings(cfgs["sim"], cfgs["grip"], cfgs["render"], source)
     settings.sim.validate()
+    settings.grip.validate(settings.sim)
     settings.render.validate()
     if goal_set is not None:
         goal_set.check_compatible(settings.sim, settings.grip, settings.render, goals_where)

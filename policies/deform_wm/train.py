@@ -67,7 +67,7 @@ def split_episodes(root: Path, split: str) -> list[int]:
         raise FileNotFoundError(f"{info_path} not found (--dataset.root={root})")
     splits = json.loads(info_path.read_text()).get("splits") or {}
     if split not in splits:
-        raise KeyError(f"{info_path}: no {split!r} split in 'splits'={splits}")
+        raise ValueError(f"{info_path}: no {split!r} split in 'splits'={splits}")
     episodes = []
     for part in str(splits[split]).split(","):
         a, b = part.split(":")
@@ -256,11 +256,43 @@ def parse_config(cfg: DeformTrainConfig) -> DeformTrainConfig:
     return cfg
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
+    from policies.cli import run_main
+
+    run_main("deform-train", train_cli, sys.argv[1:] if argv is None else argv,
+             interrupted="interrupted; resume from the last checkpoint with --config_path=OUTPUT_DIR/checkpoints/"
+                         "last/pretrained_model/train_config.json --resume=true")
+
+
+def _flag(argv: list[str], name: str) -> str | None:
+    return next((a.split("=", 1)[1] for a in reversed(argv) if a.startswith(f"--{name}=")), None)
+
+
+def train_cli(argv: list[str]) -> None:
+    """Checks that name the problem before LeRobot's parser and loader would bury it, then run."""
     from lerobot.utils.import_utils import register_third_party_plugins
 
+    from policies.cli import check_flags, flag_names, parse
+    from policies.deform_wm.files import check_dataset_files
+
+    if _flag(argv, "dataset.root") is not None:  # a broken file is named here, not deep inside LeRobot
+        check_dataset_files(Path(_flag(argv, "dataset.root")))
+    if _flag(argv, "config_path") is None:
+        check_flags(argv, flag_names(DeformTrainConfig, argv), extra=("config_path",))
+    if _flag(argv, "policy.type") in (None, "deform_wm") and _flag(argv, "policy.path") is None:
+        # The policy's own checks first: through lerobot's parser a refusal in DeformWMConfig only
+        # reads "Could not decode the value into any of the given types".
+        from policies.deform_wm.configuration_deform_wm import DeformWMConfig
+
+        lerobot_only = ("--policy.type=", "--policy.discover_packages_path=")
+        parse(DeformWMConfig, ["--" + a[len("--policy."):] for a in argv
+                               if a.startswith("--policy.") and not a.startswith(lerobot_only)])
     register_third_party_plugins()
-    run(parse_config())
+    old_argv, sys.argv = sys.argv, ["deform-train", *argv]
+    try:
+        run(parse_config())
+    finally:
+        sys.argv = old_argv
 
 
 if __name__ == "__main__":
