@@ -131,14 +131,14 @@ class GoalSet:
 
     def check_compatible(self, sim_cfg, grip_cfg, render_cfg, where: str) -> None:
         """Refuse a goal set made with a different simulator, gripper or camera: the metrics would not compare."""
-        from deform_dataset.config import config_from_dict
+        from deform_dataset.config import GripConfig, RenderConfig, SimConfig, config_from_dict
 
         problems = []
-        for part, stored, current in (("sim", self.sim, sim_cfg), ("grip", self.grip, grip_cfg),
-                                      ("render", self.render, render_cfg)):
+        for part, cls, stored, current in (("sim", SimConfig, self.sim, sim_cfg), ("grip", GripConfig, self.grip, grip_cfg),
+                                           ("render", RenderConfig, self.render, render_cfg)):
             # through the dataclass: a field added since the set was made counts with its default
-            stored = plain_dict(config_from_dict(type(current), stored, f"{where}: {part}"))
-            problems += config_diff(part, stored, plain_dict(current), IGNORED_SIM_FIELDS if part == "sim" else set())
+            stored, current = (plain_dict(config_from_dict(cls, plain_dict(c), f"{where}: {part}")) for c in (stored, current))
+            problems += config_diff(part, stored, current, IGNORED_SIM_FIELDS if part == "sim" else set())
         if problems:
             raise ValueError(
                 f"goal set {where} was made with another simulator than the one evaluating: "
