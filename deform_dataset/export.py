@@ -25,6 +25,7 @@ import numpy as np
 from tqdm import tqdm
 
 from deform_dataset.config import EpisodeConfig, GripConfig, RenderConfig, SimConfig
+from deform_dataset.distributed import RayArgs, check_executor, select_episodes
 from deform_dataset.episodes import ACTION_NAMES, STATE_NAMES, Episode
 
 TASK = "squeeze the plasticine cube"
@@ -42,6 +43,10 @@ class ExportConfig:
     grips: int = 3
     seed: int = 0  # episode i uses seed + i
     workers: int = 1  # simulation processes; any count gives the same bytes
+    executor: str = "local"  # "local": --workers processes; "ray": one Ray task per episode (same bytes)
+    ray: RayArgs = field(default_factory=RayArgs)
+    episode_range: str | None = None  # "a:b": write only episodes a..b-1, a shard for deform-merge
+    shard: str | None = None  # "i/n": shard i of n equal shards (the matching --episode_range)
     overwrite: bool = False
     frames: bool = True  # also write the control-rate dataset <root>_frames
     vcodec: str = "libsvtav1"  # LeRobot's default (AV1); "h264" also works
@@ -70,11 +75,13 @@ class ExportConfig:
             raise ValueError(f"--workers={self.workers}: expected >= 1")
         if self.render.out_size % 14:
             raise ValueError(f"--render.out_size={self.render.out_size}: expected a multiple of 14 (ViT patches)")
+        check_executor(self.executor, self.ray)
 
     def fingerprint(self) -> dict:
         """What determines the bytes of the episodes (not where they go or how many workers)."""
         d = dataclasses.asdict(self)
-        for k in ("root", "repo_id", "workers", "overwrite", "episodes", "val_episodes", "frames", "vcodec"):
+        for k in ("root", "repo_id", "workers", "overwrite", "episodes", "val_episodes", "frames", "vcodec",
+                  "executor", "ray", "episode_range", "shard"):
             d.pop(k)
         d["sim"].pop("num_threads")
         return json.loads(json.dumps(d, default=str))
@@ -127,7 +134,11 @@ def simulate_all(cfg: ExportConfig, cache: Path) -> None:
         print(f"resuming: {cfg.episodes - len(todo)} of {cfg.episodes} episodes already simulated in {cache}")
     jobs = [(cfg, i, episode_file(cache, i)) for i in todo]
     bar = tqdm(total=len(jobs), desc="simulating episodes", unit="ep")
-    if cfg.workers == 1 or len(jobs) <= 1:
+    if cfg.executor == "ray" and jobs:
+        from deform_dataset.distributed import simulate_on_ray
+
+        simulate_on_ray(cfg, jobs, bar.update)
+    elif cfg.workers == 1 or len(jobs) <= 1:
         for job in jobs:
             _simulate(job)
             bar.update()
@@ -201,6 +212,7 @@ def check_target(path: Path, overwrite: bool, flag_hint: str) -> None:
 def export(cfg: ExportConfig, command: str = "deform-export") -> dict:
     """Simulate and write both datasets; returns a summary. Nothing appears at root until done."""
     cfg.validate()
+    cfg = select_episodes(cfg)  # --episode_range / --shard: those episodes as a dataset of their own
     cfg.root = Path(cfg.root)
     check_target(cfg.root, cfg.overwrite, "--root")
     if cfg.frames:

@@ -30,8 +30,10 @@ import draccus
 import numpy as np
 
 from deform_dataset.config import GripConfig, RenderConfig, SimConfig
+from deform_dataset.distributed import RayArgs, check_executor
 from eval import report
 from eval.cards import update_model_card
+from eval.executors import ray_executor_session, rollout_runner
 from eval.goals import GOAL_SEED_BASE, IGNORED_SIM_FIELDS, GoalSet, action_array, config_diff, make_goal_set, plain_dict
 from eval.metrics import SHAPE_METRICS
 from eval.rollout import config_from_dict, execute_grip, read_dataset_sim_json, start_rollout
@@ -84,6 +86,8 @@ class EvalConfig:
     render: RenderConfig = field(default_factory=RenderConfig)
     rerun_max_points: int = 2000
     update_cards: bool = True
+    executor: str = "local"  # "ray": rollouts of (goal, method) pairs and baselines as Ray tasks (same results)
+    ray: RayArgs = field(default_factory=RayArgs)
 
 
 # ---- checkpoints ------------------------------------------------------------------------------
@@ -231,7 +235,7 @@ def log_rollout(recorder, method, goal, ro, plans=()) -> None:
     recorder.end_rollout()
 
 
-def evaluate_policy(policy, name, goal_set, sim, grip_cfg, out_size, args, horizon, recorder, bar):
+def evaluate_policy(policy, name, goal_set, sim, grip_cfg, out_size, args, horizon, recorder, bar, rollouts):
     """Open loop: one batched CEM plan for all goals, then execute. MPC: per goal, replan after
     every grip over the remaining grips (the horizon shrinks, so every method makes `horizon` grips)."""
     goals = goal_set.goals
@@ -240,8 +244,8 @@ def evaluate_policy(policy, name, goal_set, sim, grip_cfg, out_size, args, horiz
     if not args.mpc:
         acts, info = policy.plan(np.stack([start] * len(goals)), np.stack([g.image_224 for g in goals]), horizon)
         share = info["plan_time_s"] / len(goals)  # one batched plan: each goal's share of its time
-        for k, g in enumerate(goals):
-            ro = run_actions(sim, g, acts[k], out_size, name)
+        done = rollouts([(g, acts[k], name) for k, g in enumerate(goals)])
+        for k, (g, ro) in enumerate(zip(goals, done, strict=True)):
             per_goal.append(per_goal_entry(g, ro, share, float(info["final_cost"][k])))
             log_rollout(recorder, name, g, ro, [(1, info["cem_costs"][k])])
             bar.update(1)
@@ -263,17 +267,24 @@ def evaluate_policy(policy, name, goal_set, sim, grip_cfg, out_size, args, horiz
     return per_goal
 
 
-def evaluate_baselines(goal_set, sim, grip_cfg, out_size, args, horizon, recorder, bar) -> dict:
+def evaluate_baselines(goal_set, sim, grip_cfg, out_size, args, horizon, recorder, bar, rollouts) -> dict:
     out = {"noop": [], "random": [], "replay": []}
+    jobs = []
     for g in goal_set.goals:
-        ro = run_actions(sim, g, [], out_size, "noop")
+        jobs.append((g, [], "noop"))
+        for d in range(args.random.draws):
+            rng = np.random.default_rng(RANDOM_SEED_BASE + 1000 * g.seed + d)
+            jobs.append((g, random_actions(rng, grip_cfg, horizon), f"random draw {d}"))
+        jobs.append((g, g.actions, "replay"))
+    done = rollouts(jobs)
+    for g in goal_set.goals:
+        ro = next(done)
         out["noop"].append(per_goal_entry(g, ro))
         log_rollout(recorder, "noop", g, ro)
         bar.update(1)
         draws = []
         for d in range(args.random.draws):
-            rng = np.random.default_rng(RANDOM_SEED_BASE + 1000 * g.seed + d)
-            ro = run_actions(sim, g, random_actions(rng, grip_cfg, horizon), out_size, f"random draw {d}")
+            ro = next(done)
             draws.append(per_goal_entry(g, ro))
             if d == 0:
                 log_rollout(recorder, "random", g, ro)  # the recording shows draw 0; results average all
@@ -281,7 +292,7 @@ def evaluate_baselines(goal_set, sim, grip_cfg, out_size, args, horizon, recorde
         out["random"].append(draws[0] | mean | {"draws": [{k: e[k] for k in mean} | {"actions": e["actions"]}
                                                           for e in draws]})  # figure: draw 0's image
         bar.update(1)
-        ro = run_actions(sim, g, g.actions, out_size, "replay")
+        ro = next(done)
         out["replay"].append(per_goal_entry(g, ro))
         log_rollout(recorder, "replay", g, ro)
         bar.update(1)
@@ -307,6 +318,7 @@ def run(args: EvalConfig, flags: set[str] | None = None) -> dict:
     ckpts = [resolve_checkpoint(p) for p in split_policy_paths(args)]
     if not ckpts and not args.baselines:
         raise ValueError("nothing to evaluate: give --policy.path or leave --baselines=true")
+    check_executor(args.executor, args.ray)
     goal_set = GoalSet.load(args.goals.path) if args.goals.path else None
     dataset_sims = [d for d in (dataset_sim_of(c) for c in ckpts) if d is not None]
     sim_cfg, grip_cfg, render_cfg, source = resolve_sim_settings(args, flags, dataset_sims, goal_set)
@@ -350,11 +362,14 @@ def run(args: EvalConfig, flags: set[str] | None = None) -> dict:
     per_method: dict[str, list] = {}
     kinds: dict[str, dict] = {}
     bar = tqdm(total=len(goal_set) * len(all_methods), desc="goals x methods", unit="rollout")
+    rollouts = rollout_runner(args.executor, args.ray, run_actions, sim, (sim_cfg, grip_cfg, render_cfg),
+                              render_cfg.out_size)
+    leave_ray = ray_executor_session(args.executor, args.ray)
     try:
         for name, ckpt, policy in zip(names, ckpts, policies, strict=True):
             bar.set_postfix_str(name)
             per_method[name] = evaluate_policy(policy, name, goal_set, sim, grip_cfg, render_cfg.out_size,
-                                               args, horizon, recorder, bar)
+                                               args, horizon, recorder, bar, rollouts)
             c = policy.config
             kinds[name] = {"kind": "policy", "checkpoint": str(ckpt), "encoder": c.encoder,
                            "cem": {"samples": c.cem_samples, "iterations": c.cem_iterations,
@@ -363,10 +378,11 @@ def run(args: EvalConfig, flags: set[str] | None = None) -> dict:
         if args.baselines:
             bar.set_postfix_str("baselines")
             per_method |= evaluate_baselines(goal_set, sim, grip_cfg, render_cfg.out_size, args, horizon,
-                                             recorder, bar)
+                                             recorder, bar, rollouts)
             kinds |= {"noop": {"kind": "noop"}, "random": {"kind": "random", "draws": args.random.draws},
                       "replay": {"kind": "replay"}}
     finally:
+        leave_ray()
         bar.close()
         recorder.close()
     os.replace(recorder.path, rrd_path)

@@ -31,6 +31,6 @@ done
 
 [ -x .venv/bin/python ] || "$PY" -m venv .venv
 .venv/bin/python -m pip install -q --upgrade pip
-.venv/bin/python -m pip install -q -e ".[test]"
+.venv/bin/python -m pip install -q -e ".[test,distributed]"
 touch .venv/.installed
 echo "virtualenv ready: .venv ($(.venv/bin/python --version))"
