@@ -11,6 +11,7 @@ The machine must be otherwise idle for the figures to mean anything.
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -38,6 +39,7 @@ def one(args) -> dict:
     cfg = export_config(args, Path(args.root), **RUNS[args.one])
     out = {"run": args.one}
     if cfg.executor == "ray":
+        os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")  # a local instance on 127.0.0.1
         import ray
 
         t = time.perf_counter()

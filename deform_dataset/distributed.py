@@ -47,6 +47,8 @@ def check_executor(executor: str, ray: RayArgs) -> None:
 # ---- Ray plumbing shared by deform-export and deform-eval --------------------------------------
 def ray_session(args: RayArgs):
     """Connect to (or start) Ray; returns a function that undoes what this call did."""
+    if not args.address:  # a local instance stays on the loopback address (read when Ray is imported)
+        os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
     try:
         import ray
     except ImportError as e:

@@ -86,7 +86,7 @@ class EvalConfig:
     render: RenderConfig = field(default_factory=RenderConfig)
     rerun_max_points: int = 2000
     update_cards: bool = True
-    executor: str = "local"  # "ray": rollouts of (goal, method) pairs and baselines as Ray tasks (same results)
+    executor: str = "local"  # "ray": open-loop rollouts and baselines as Ray tasks (same results; MPC stays here)
     ray: RayArgs = field(default_factory=RayArgs)
 
 

@@ -71,15 +71,16 @@ def executors(args, export_args: list[str]):
         running = min(args.tasks, args.workers if args.workers > 0 else args.tasks)
         shards = [ExportShard(args.root, export_args, threads=max(1, len(os.sched_getaffinity(0)) // running))]
         first = LocalPipelineExecutor(shards, tasks=args.tasks, workers=args.workers, logging_dir=str(logs / "export"))
-        return LocalPipelineExecutor(merge, tasks=1, logging_dir=str(logs / "merge"), depends=first)
+        # Not depends=: datatrove would wait forever for a shard that failed; check, then merge.
+        return first, LocalPipelineExecutor(merge, tasks=1, logging_dir=str(logs / "merge"))
     common = dict(partition=args.partition, time=args.time, cpus_per_task=args.cpus_per_task,
                   mem_per_cpu_gb=args.mem_per_cpu_gb, venv_path=args.venv_path,
                   slurm_logs_folder=str(logs / "slurm"))
     shards = [ExportShard(args.root, export_args, threads=args.cpus_per_task)]
     first = SlurmPipelineExecutor(shards, tasks=args.tasks, workers=args.workers, job_name="deform-export",
                                   logging_dir=str(logs / "export"), **common)
-    return SlurmPipelineExecutor(merge, tasks=1, job_name="deform-merge", logging_dir=str(logs / "merge"),
-                                 depends=first, **common)
+    return None, SlurmPipelineExecutor(merge, tasks=1, job_name="deform-merge", logging_dir=str(logs / "merge"),
+                                       depends=first, **common)  # submits the array, then the merge after it
 
 
 def parse(argv: list[str]):
@@ -107,7 +108,15 @@ def parse(argv: list[str]):
 
 def main(argv: list[str] | None = None) -> None:
     args, export_args = parse(sys.argv[1:] if argv is None else argv)
-    executors(args, [f"--repo_id={args.repo_id}", *export_args]).run()
+    shards, merge = executors(args, [f"--repo_id={args.repo_id}", *export_args])
+    if shards is not None:
+        shards.run()
+        failed = shards.get_incomplete_ranks(skip_completed=True)
+        if failed:
+            raise SystemExit(f"slurm_export: error: shard(s) {failed} of {args.tasks} failed; see the logs in "
+                             f"{shards.logging_dir.path}, fix the cause and re-run the same command (finished "
+                             "shards are skipped)")
+    merge.run()
 
 
 if __name__ == "__main__":
