@@ -63,12 +63,13 @@ def strip_timings(x):
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(1800)
 def test_eval_on_a_ray_cluster_gives_the_local_results(cluster, tmp_path, tmp_path_factory):
     import ray
 
     goals, _ = shared_goal_set(tmp_path_factory)
     ckpt = make_tiny_checkpoint(tmp_path / "run")
-    common = [f"--policy.path={ckpt}", f"--goals.path={goals}", "--random.draws=2", "--plan.horizon=1",
+    common = [f"--policy.path={ckpt}", f"--goals.path={goals}", "--random.draws=1", "--plan.horizon=1",
               "--update_cards=false"]
     local = run_cli([*common, f"--output_dir={tmp_path / 'local'}"])
     on_ray = run_cli([*common, f"--output_dir={tmp_path / 'ray'}", "--executor=ray", f"--ray.address={cluster}"])

@@ -32,6 +32,14 @@ def tiny(root: Path, **overrides) -> ExportConfig:
                         **overrides)
 
 
+def free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
 def files(root: Path) -> dict[str, bytes]:
     return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
 
@@ -149,8 +157,11 @@ def test_accelerate_two_cpu_processes_train_a_checkpoint_that_plans(tiny_real_ex
 
     root, repo_id = tiny_real_export
     out = tmp_path / "out"
-    cmd = [str(BIN / "accelerate"), "launch", "--cpu", "--num_processes=2", "--num_machines=1",
-           "--mixed_precision=no", "--dynamo_backend=no", str(BIN / "lerobot-train"),
+    # --multi_gpu on a machine without GPUs: accelerate starts 2 CPU processes joined with gloo
+    # (--cpu alone would launch one process).
+    cmd = [str(BIN / "accelerate"), "launch", "--multi_gpu", "--num_processes=2", "--num_machines=1",
+           "--main_process_ip=127.0.0.1", f"--main_process_port={free_port()}", "--mixed_precision=no",
+           "--dynamo_backend=no", str(BIN / "lerobot-train"),
            "--policy.discover_packages_path=policies.deform_wm", "--policy.type=deform_wm", "--policy.device=cpu",
            "--policy.push_to_hub=false", f"--dataset.repo_id={repo_id}", f"--dataset.root={root}",
            "--dataset.video_backend=pyav", "--steps=2", "--batch_size=2", "--num_workers=0", f"--output_dir={out}",
@@ -169,4 +180,4 @@ def test_accelerate_two_cpu_processes_train_a_checkpoint_that_plans(tiny_real_ex
 def test_scale_benchmark_runs():
     proc = subprocess.run([sys.executable, str(REPO / "benchmarks" / "scale.py"), "--help"], capture_output=True,
                           text=True, timeout=120)
-    assert proc.returncode == 0 and "--episodes" in proc.stdout and "ray" in proc.stdout
+    assert proc.returncode == 0 and "--episodes" in proc.stdout and "Ray with 2 CPUs" in proc.stdout
