@@ -43,7 +43,7 @@ def one(args) -> dict:
         import ray
 
         t = time.perf_counter()
-        ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+        ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False)
         out["ray_init_s"] = time.perf_counter() - t
     t = time.perf_counter()
     export(cfg)

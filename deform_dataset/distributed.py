@@ -55,7 +55,8 @@ def ray_session(args: RayArgs):
         raise RuntimeError("--executor=ray needs Ray: pip install 'deform-wm[distributed]'") from e
     if ray.is_initialized():  # the caller's own session (e.g. ray.init(num_cpus=2) in a test)
         return lambda: None
-    kwargs = {"address": args.address} if args.address else {"num_cpus": args.num_cpus}
+    # address "local": a new instance of our own, never one that another program started here
+    kwargs = {"address": args.address} if args.address else {"address": "local", "num_cpus": args.num_cpus}
     try:
         ray.init(**kwargs, include_dashboard=False, logging_level="warning", log_to_driver=False)
     except ConnectionError as e:
