@@ -35,14 +35,16 @@ from pathlib import Path
 
 import numpy as np
 
+from deform_dataset.distributed import RayArgs, check_executor
 from eval import report
-from policies import cli
 from eval.cards import update_model_card
+from eval.executors import make_executor
 from eval.goals import GOAL_DEFAULTS, SUITE_NAMES, GoalSet, action_array, goal_suite, make_goal_set, plain_dict
 from eval.oracle import OracleArgs, oracle_plan
 from eval.metrics import SHAPE_METRICS
 from eval.rollout import GripExecutor, Rollout, score
 from eval.settings import GripOverrides, RenderOverrides, SimOverrides, SimSettings, given, load_settings
+from policies import cli
 
 log = logging.getLogger("deform-eval")
 SUITE_NUM = 15  # goals per suite: 5 cannot resolve the millimetre differences between planners
@@ -113,6 +115,8 @@ class EvalConfig:
     render: RenderOverrides = field(default_factory=RenderOverrides)
     rerun_max_points: int = 2000
     update_cards: bool = True
+    executor: str = "local"  # "ray": open-loop rollouts and baselines as Ray tasks (same results; MPC stays here)
+    ray: RayArgs = field(default_factory=RayArgs)
 
 
 DEFAULT_HORIZON = 3  # grips per rollout when no checkpoint gives one (baselines only)
@@ -257,6 +261,7 @@ def check_cards_writable(ckpts: list[Path]) -> None:
 
 def resolve(args: EvalConfig) -> Resolved:
     check_numeric_flags(args)
+    check_executor(args.executor, args.ray)
     out_dir = Path(args.output_dir)
     ckpts = [resolve_checkpoint(p) for p in split_policy_paths(args)]
     if not ckpts and not args.baselines:
@@ -326,9 +331,9 @@ def plan_open_loop(policy, name, goal_set, executor, s: RunSettings) -> list[Goa
     start = executor.start().start_image
     acts, info = policy.plan(np.stack([start] * len(goals)), np.stack([g.image_224 for g in goals]), s.horizon)
     share = info["plan_time_s"] / len(goals)  # one batched plan: each goal's share of its time
+    rollouts = executor.run_many([(acts[k], f"{name}, goal {g.index}") for k, g in enumerate(goals)])
     runs = []
-    for k, g in enumerate(goals):
-        ro = executor.run(acts[k], where=f"{name}, goal {g.index}")
+    for k, ro in enumerate(rollouts):
         runs.append(GoalRun(ro, share, float(info["final_cost"][k]), [(1, info["cem_costs"][k])]))
         s.progress()
     return runs
@@ -352,35 +357,37 @@ def plan_mpc(policy, name, goal_set, executor, s: RunSettings) -> list[GoalRun]:
     return runs
 
 
-def noop(goal_set, executor, s: RunSettings) -> list[GoalRun]:
+def _each(rollouts, s: RunSettings) -> list[GoalRun]:
     runs = []
-    for g in goal_set.goals:
-        runs.append(GoalRun(executor.run([], where=f"noop, goal {g.index}")))
+    for ro in rollouts:
+        runs.append(GoalRun(ro))
         s.progress()
     return runs
+
+
+def noop(goal_set, executor, s: RunSettings) -> list[GoalRun]:
+    return _each(executor.run_many([([], f"noop, goal {g.index}") for g in goal_set.goals]), s)
 
 
 def random_grips(goal_set, executor, s: RunSettings) -> list[GoalRun]:
     from deform_dataset.episodes import sample_grip
 
-    runs = []
+    jobs = []
     for g in goal_set.goals:
-        draws = []
         for d in range(s.random_draws):
             rng = np.random.default_rng(RANDOM_SEED_BASE + 1000 * g.seed + d)
             actions = np.stack([action_array(sample_grip(rng, s.grip_cfg)) for _ in range(s.horizon)])
-            draws.append(executor.run(actions, where=f"random draw {d}, goal {g.index}"))
+            jobs.append((actions, f"random draw {d}, goal {g.index}"))
+    rollouts, runs = executor.run_many(jobs), []
+    for k in range(len(goal_set)):
+        draws = rollouts[k * s.random_draws : (k + 1) * s.random_draws]
         runs.append(GoalRun(draws[0], draws=draws))  # the recording and the figure show draw 0
         s.progress()
     return runs
 
 
 def replay(goal_set, executor, s: RunSettings) -> list[GoalRun]:
-    runs = []
-    for g in goal_set.goals:
-        runs.append(GoalRun(executor.run(g.actions, where=f"replay, goal {g.index}")))
-        s.progress()
-    return runs
+    return _each(executor.run_many([(g.actions, f"replay, goal {g.index}") for g in goal_set.goals]), s)
 
 
 def oracle_method(args: OracleArgs) -> Method:
@@ -498,7 +505,7 @@ def run(args: EvalConfig) -> dict:
         (out_dir / name).unlink(missing_ok=True)
 
     sim = PlasticineSim(st.sim, st.grip, st.render)
-    executor = GripExecutor(sim, st.render.out_size)
+    executor, leave_ray = make_executor(args.executor, args.ray, sim, (st.sim, st.grip, st.render), st.render.out_size)
     goal_set, goals_path = r.goal_set, Path(args.goals.path) if args.goals.path else None
     if goal_set is None:
         spec = r.goals_spec
@@ -522,6 +529,7 @@ def run(args: EvalConfig) -> dict:
     try:
         per_method, finals = run_suite(methods, goal_set, executor, r.run, recorder)
     finally:
+        leave_ray()
         bar.close()
         recorder.close()
     os.replace(recorder.path, out_dir / "rollouts.rrd")

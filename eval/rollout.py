@@ -74,6 +74,10 @@ class GripExecutor:
             self.grip(ro, a, where=f"{where}, grip {j + 1}")
         return ro
 
+    def run_many(self, jobs: list[tuple]) -> list[Rollout]:
+        """[(actions, where)] -> their rollouts, in order (eval/executors.py runs them as Ray tasks)."""
+        return [self.run(actions, where) for actions, where in jobs]
+
 
 def clip_to_workspace(action, grip_cfg) -> np.ndarray:
     """(4,) float64 inside the workspace. Float32 storage rounds a bound like r = -pi/2 just past
