@@ -12,7 +12,9 @@ stripped to group them. For each suite and configuration:
 - `paired diff`: per goal, model - no-op (averaged over seeds), mean ± standard error over goals,
   and on how many goals the model is closer than no-op: a paired comparison has far less noise;
 - `/ oracle`: the same ratio against the physics oracle on the goals it was run on (a `oracle`
-  method in any results file), else `-`.
+  method in any results file), else `-`;
+- `paired diff vs <first>`: per goal, this configuration - the first one listed (each averaged over
+  seeds), mean ± standard error over goals: how a change is judged.
 """
 
 from __future__ import annotations
@@ -79,7 +81,13 @@ def quality_rows(suite: dict) -> list[dict]:
             idx = [goals.index(g) for g in og]
             row["ratio_oracle"] = per_seed[:, idx].mean(1) / np.mean([oracle[g] for g in og])
             row["oracle_goals"] = len(og)
+        row["per_goal"] = dict(zip(goals, per_seed.mean(0), strict=True))
         rows.append(row)
+    ref = rows[0]["per_goal"] if rows else {}
+    for row in rows[1:]:  # each configuration against the first one, paired on the goals both have
+        common = sorted(set(ref) & set(row["per_goal"]))
+        d = np.array([row["per_goal"][g] - ref[g] for g in common])
+        row["vs_first"] = (d.mean(), d.std(ddof=1) / np.sqrt(len(d)) if len(d) > 1 else 0.0, int((d < 0).sum()), len(d))
     return rows
 
 
@@ -91,17 +99,21 @@ def quality_table(all_results: list[dict]) -> str:
         if "noop" not in m:
             out.append("no noop results for these goals: the ratios need deform-eval --baselines=true on them\n")
             continue
-        out.append("| configuration | seeds | CD mean-L2 (m) | / noop | paired diff vs noop (m) | closer | / oracle |")
-        out.append("|---|---|---|---|---|---|---|")
-        for r in quality_rows(suite):
+        rows = quality_rows(suite)
+        out.append("| configuration | seeds | CD mean-L2 (m) | / noop | paired diff vs noop (m) | closer | / oracle "
+                   f"| paired diff vs {rows[0]['config'] if rows else '-'} (m) |")
+        out.append("|---|---|---|---|---|---|---|---|")
+        for r in rows:
             orc = f"{_fmt(r['ratio_oracle'])} ({r['oracle_goals']} goals)" if "ratio_oracle" in r else "-"
+            vs = "-" if "vs_first" not in r else (f"{r['vs_first'][0]:+.4f} ± {r['vs_first'][1]:.4f} "
+                                                  f"(closer on {r['vs_first'][2]}/{r['vs_first'][3]})")
             out.append(f"| {r['config']} | {r['seeds']} | {_fmt(r['cd'], 4)} | {_fmt(r['ratio_noop'])} | "
-                       f"{r['diff_mean']:+.4f} ± {r['diff_sem']:.4f} | {r['closer']}/{r['goals']} | {orc} |")
+                       f"{r['diff_mean']:+.4f} ± {r['diff_sem']:.4f} | {r['closer']}/{r['goals']} | {orc} | {vs} |")
         for base in ("noop", "random", "oracle", "replay"):
             if base in m:
                 vals = list(m[base].values())
                 out.append(f"| {base} | - | {np.mean(vals):.4f} ({len(vals)} goals) | "
-                           f"{np.mean(vals) / np.mean([m['noop'][g] for g in m[base]]):.3f} | | | |")
+                           f"{np.mean(vals) / np.mean([m['noop'][g] for g in m[base]]):.3f} | | | | |")
         out.append("")
     return "\n".join(out)
 
