@@ -3,7 +3,8 @@
 # particles, the paper-size world model (depth 6, width 384, batch 8, 10 epochs; AdamW 5e-4 cosine)
 # for SEEDS training seeds, 5 out-of-distribution goals (4-6 grips), CEM 16 x 20, against the
 # no-op / random / replay baselines. DINOv2 runs too when DINOV2_WEIGHTS points to the
-# official dinov2_vits14_pretrain.pth (nothing is downloaded). ~1 h on 2 CPU cores.
+# official dinov2_vits14_pretrain.pth (nothing is downloaded). Then both goal suites (issue 11) with
+# eval.quality's paired table; ORACLE=1 adds the physics oracle. ~2 h on 2 CPU cores.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export HF_HUB_OFFLINE=1 SVT_LOG=1
@@ -46,9 +47,15 @@ for enc in $encoders; do
   done
 done
 
-echo "== deform-eval: 5 goals, CEM 16 x 20, all checkpoints and the baselines"
-rm -rf "$OUT/eval"
+echo "== deform-eval: the paper's 5 goals, CEM 16 x 20, all checkpoints and the baselines"
+rm -rf "$OUT/eval" "$OUT/eval_suites"
 $BIN/deform-eval $(printf -- '--policy.path=%s ' "${paths[@]}") --output_dir="$OUT/eval" \
   --plan.samples=16 --plan.iterations=20
 $BIN/python -m eval.seeds "$OUT/eval/results.json" | tee "$OUT/eval/seeds.md"
-echo "results: $OUT/eval/results.md, $OUT/eval/seeds.md, $OUT/eval/results.png, $OUT/eval/rollouts.rrd"
+
+echo "== deform-eval: both goal suites (15 in-horizon + 15 ood goals), paired against no-op"
+oracle=()
+[ "${ORACLE:-0}" = 1 ] && oracle=(--oracle.enabled=true)  # CEM on the true simulator: hours on a CPU
+$BIN/deform-eval $(printf -- '--policy.path=%s ' "${paths[@]}") --output_dir="$OUT/eval_suites" \
+  --goals.suite=both --plan.samples=16 --plan.iterations=20 "${oracle[@]}"
+echo "results: $OUT/eval/results.md, $OUT/eval/seeds.md, $OUT/eval_suites/quality.md, $OUT/eval*/**/rollouts.rrd"

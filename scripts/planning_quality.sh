@@ -1,0 +1,48 @@
+#!/usr/bin/env bash
+# Issue 11's lever study at the demo scale (3k particles, 48^3 grid, the demo-size model, 10 epochs),
+# 3 training seeds per configuration, both goal suites (15 goals each), paired against no-op:
+#   base   60 exported episodes (50 train = 150 grips = 7.7 min of interaction)
+#   ms     the same data, --policy.multistep_weight=1
+#   dagger base's data + 25 on-policy episodes planned by base_s<seed> (225 grips = 11.5 min)
+#   ctl    base's data + 25 more random episodes (the same 11.5 min: is it the data or its source?)
+# ~4 h of one core per configuration on this 2-core CPU. Results: $OUT/quality.md
+set -euo pipefail
+cd "$(dirname "$0")/.."
+export HF_HUB_OFFLINE=1 SVT_LOG=1 OMP_NUM_THREADS=1
+OUT=${QUALITY_OUT:-outputs/planning_quality}
+BIN=.venv/bin
+SIM="--sim.n_particles=3000 --sim.grid_size=48"
+MODEL="--policy.depth=3 --policy.width=192 --policy.n_heads=3 --policy.mlp_dim=768 --policy.encoder_input_size=112"
+mkdir -p "$OUT"
+[ -f "$OUT/data60/meta/info.json" ] || $BIN/deform-export --root="$OUT/data60" --repo_id=local/data60 --episodes=60 \
+  --val_episodes=10 --workers=2 $SIM
+[ -f "$OUT/extra25/meta/info.json" ] || $BIN/deform-export --root="$OUT/extra25" --repo_id=local/extra25 --seed=60 \
+  --episodes=25 --val_episodes=0 --frames=false $SIM
+[ -f "$OUT/data85/meta/info.json" ] || $BIN/python -c "from eval.collect import append_episodes; \
+  append_episodes('$OUT/data60', '$OUT/extra25', '$OUT/data85', {'offline': 'random episodes, seeds 60-84'})"
+
+train() {  # train NAME SEED DATA [flags]
+  local run="$OUT/train/$1_s$2"
+  [ -e "$run/checkpoints/last/pretrained_model/model.safetensors" ] && return
+  rm -rf "$run"
+  $BIN/deform-train --dataset.repo_id=local/$(basename "$3") --dataset.root="$3" --output_dir="$run" --epochs=10 \
+    --batch_size=8 --seed="$2" $MODEL "${@:4}"
+}
+evaluate() {  # evaluate NAME: the 3 seeds on both suites, on the baselines' goals
+  [ -f "$OUT/eval_$1/ood/results.json" ] && return
+  $BIN/deform-eval --policy.path="$OUT/train/$1_s0,$OUT/train/$1_s1,$OUT/train/$1_s2" --goals.suite=both \
+    --goals.path="$OUT/eval_baselines" --baselines=false --update_cards=false --output_dir="$OUT/eval_$1"
+}
+[ -f "$OUT/eval_baselines/ood/results.json" ] || $BIN/deform-eval --goals.suite=both --random.draws=2 \
+  --output_dir="$OUT/eval_baselines" $SIM
+for s in 0 1 2; do
+  train base $s "$OUT/data60"
+  train ms $s "$OUT/data60" --policy.multistep_weight=1.0
+  train ctl $s "$OUT/data85"
+  [ -f "$OUT/data_r1_s$s/meta/info.json" ] || $BIN/deform-collect --policy.path="$OUT/train/base_s$s" \
+    --dataset.root="$OUT/data60" --output_root="$OUT/data_r1_s$s" --goals.num=25
+  train dagger $s "$OUT/data_r1_s$s"
+done
+for name in base ms ctl dagger; do evaluate $name; done
+$BIN/python -m eval.quality "$OUT"/eval_baselines/*/results.json "$OUT"/eval_{base,ms,ctl,dagger}/*/results.json \
+  | tee "$OUT/quality.md"
