@@ -11,7 +11,7 @@ import time
 from pathlib import Path
 
 import pytest
-from tests.test_eval_helpers import make_tiny_checkpoint, shared_goal_set
+from tests.eval_fixtures import make_tiny_checkpoint, shared_goal_set
 
 from eval.evaluate import run_cli
 
