@@ -11,10 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from wm_fixtures import TINY_FLAGS, tiny_config, write_synthetic_grip_dataset  # noqa: E402
+from tests.wm_fixtures import TINY_FLAGS, tiny_config, write_synthetic_grip_dataset
 
-from policies import cli  # noqa: E402
+from policies import cli
 
 BIN = Path(sys.executable).parent
 ENV = {**os.environ, "HF_HUB_OFFLINE": "1"}
@@ -37,7 +36,7 @@ def dataset(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory):
-    from tests.test_eval_helpers import make_tiny_checkpoint
+    from tests.eval_fixtures import make_tiny_checkpoint
 
     return make_tiny_checkpoint(tmp_path_factory.mktemp("ckpt") / "run")
 
