@@ -126,7 +126,6 @@ def collect(cfg: CollectConfig) -> dict:
     if not (src / SIM_META).is_file():
         raise FileNotFoundError(f"--dataset.root={src}: no {SIM_META} (not a deform-export dataset)")
     meta = json.loads((src / SIM_META).read_text())
-    info = json.loads((src / "meta" / "info.json").read_text())
     export_cfg = config_from_dict(ExportConfig, {k: v for k, v in meta["export"].items()}, f"{src / SIM_META}: export")
     ckpt = resolve_checkpoint(cfg.policy.path)
     policy = DeformWMPolicy.from_pretrained(ckpt).to(cfg.policy.device).eval()

@@ -148,6 +148,7 @@ def test_collect_appends_executed_plans_as_lerobot_episodes_training_reads(tiny_
     summary = collect(CollectConfig(output_root=str(out), policy=CollectPolicy(path=str(ckpt)),
                                     dataset=CollectDataset(root=str(root)), goals=CollectGoals(num=2, min_grips=2, max_grips=3)))
     info = json.loads((out / "meta" / "info.json").read_text())
+    assert summary["collected"] == 2 and summary["episodes"] == 6
     assert info["total_episodes"] == 6 and info["splits"] == {"train": "0:3,4:6", "val": "3:4"}
     sim_meta = json.loads((out / "meta" / "deform_sim.json").read_text())
     assert sim_meta["interaction"]["train_grips"] == 3 * 2 + 2 * 2

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from deform_dataset.config import GripConfig, MaterialConfig, SimConfig
+from deform_dataset.config import MaterialConfig, SimConfig
 from deform_dataset.episodes import extent_along, sample_grip, simulate_episode
 from deform_dataset.sim import ActionOutOfRange, GripAction, PlasticineSim, SimulationError
 from tests.sim_fixtures import small_sim, tiny_render
