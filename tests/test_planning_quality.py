@@ -111,7 +111,7 @@ def test_oracle_lands_far_closer_than_noop_and_reports_the_executed_cost():
     from eval.oracle import OracleArgs, oracle_plan
     from eval.rollout import clip_to_workspace
 
-    sim_cfg = SimConfig(n_particles=800, grid_size=32, num_threads=1)
+    sim_cfg = SimConfig(n_particles=800, grid_size=32)  # one Taichi setting per process: the default
     sim = PlasticineSim(sim_cfg)
     suite = goal_suite("in_horizon", horizon=1)
     goals = make_goal_set(sim, sim_cfg, sim.grip_cfg, sim.renderer.cfg, 1, suite.min_grips, suite.max_grips,
