@@ -125,7 +125,7 @@ def _simulate_task(cfg, index: int) -> bytes:
         path = Path(tmp) / "episode.npz"
         export._simulate((cfg, index, path))
         if save_kernel_cache_once():
-            export._SIM = None
+            export._SIM = (None, None)
         return path.read_bytes()
 
 

@@ -113,7 +113,7 @@ def features(cfg: ExportConfig, action_names: list[str]) -> dict:
 
 
 # ---- simulation (one Taichi runtime per worker process) -------------------------------------
-_SIM = None
+_SIM: tuple = (None, None)  # (the settings it was built for, the simulator)
 
 
 def _simulate(args: tuple[ExportConfig, int, Path]) -> int:
@@ -122,9 +122,11 @@ def _simulate(args: tuple[ExportConfig, int, Path]) -> int:
     from deform_dataset.episodes import simulate_episode
     from deform_dataset.sim import PlasticineSim
 
-    if _SIM is None:
-        _SIM = PlasticineSim(cfg.sim, cfg.grip, cfg.render)
-    episode = simulate_episode(_SIM, cfg.seed + index, cfg.grips, cfg.render, where=f"episode {index}")
+    # A process that exports twice (tests, notebooks) must not reuse a simulator built for other settings.
+    settings = (cfg.sim, cfg.grip, cfg.render)
+    if _SIM[0] != settings:
+        _SIM = (settings, PlasticineSim(cfg.sim, cfg.grip, cfg.render))
+    episode = simulate_episode(_SIM[1], cfg.seed + index, cfg.grips, cfg.render, where=f"episode {index}")
     tmp = path.with_suffix(".tmp.npz")
     try:
         np.savez(tmp, **episode.arrays())

@@ -1,5 +1,6 @@
 """deform-export end to end through the real LeRobotDataset, on a tiny configuration."""
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -97,6 +98,19 @@ def test_two_workers_give_the_same_bytes_as_one(exported, tmp_path):
         assert np.array_equal(a["positions"], b["positions"]) and np.array_equal(a["actions"], b["actions"])
     data = lambda root: pd.read_parquet(root / "data" / "chunk-000" / "file-000.parquet")
     pd.testing.assert_frame_equal(data(cfg.root), data(other.root))
+
+
+def test_a_second_export_in_the_same_process_uses_its_own_settings(exported, tmp_path):
+    """The in-process simulator is rebuilt when the settings change (it once leaked between exports)."""
+    cfg, _ = exported
+    one = dict(episodes=1, val_episodes=0, frames=False)
+    other = dataclasses.replace(tiny_export(tmp_path / "other"), sim=SimConfig(n_particles=500, grid_size=32), **one)
+    export(other)
+    again = dataclasses.replace(tiny_export(tmp_path / "again"), **one)
+    export(again)
+    first = lambda root: np.load(root / "particles" / "episode_000000.npz")["positions"]  # noqa: E731
+    assert first(other.root).shape[-2] == 500
+    assert np.array_equal(first(again.root), first(cfg.root))
 
 
 def test_existing_root_is_refused_and_left_untouched(exported):

@@ -86,9 +86,12 @@ def test_lerobot_eval_runs_the_policy(goals, tmp_path):
     overall = info["overall"]
     assert overall["n_episodes"] == 2
     # success is "some grip came within the threshold", i.e. max reward (= -Chamfer) above -threshold
-    episodes = info["per_episode"]
-    success = [e["max_reward"] > -DEFAULT_SUCCESS_THRESHOLD for e in episodes]
-    assert [e["success"] for e in episodes] == success
+    # LeRobot 0.6.1 keeps the per-episode lists under per_task[i]["metrics"]
+    (task,) = info["per_task"]
+    max_rewards, successes = task["metrics"]["max_rewards"], task["metrics"]["successes"]
+    assert len(max_rewards) == len(successes) == 2
+    success = [r > -DEFAULT_SUCCESS_THRESHOLD for r in max_rewards]
+    assert successes == success
     assert overall["pc_success"] == pytest.approx(100 * np.mean(success))
     assert -1.0 < overall["avg_max_reward"] < 0.0  # reward = -Chamfer (mean-L2) after each grip
     assert all(Path(p).is_file() for p in overall["video_paths"])
