@@ -4,7 +4,8 @@ Prints: a large matmul's GFLOP/s (fp32, bf16) as the ceiling; the train-step tim
 batch 8 over 3 x 196 tokens, 6 layers x 384 (fp32 vs bf16 autocast); one CEM plan
 (16 samples x 20 iterations, T = 3) fp32 vs bf16, all samples batched vs one sample per
 forward (slow variants are timed over fewer iterations and extrapolated, marked "~"); and
-several goals planned in one call. Achieved GFLOP/s use analytic FLOP counts (2 x MACs).
+several goals planned in one call; and the plan with the key/value cache against the full recompute,
+in the same run. Achieved GFLOP/s use analytic FLOP counts (2 x MACs).
 
     .venv/bin/python benchmarks/world_model.py            # full
     .venv/bin/python benchmarks/world_model.py --quick    # fewer repeats
@@ -71,8 +72,9 @@ def train_step_time(bf16: bool, reps: int) -> float:
     return min(times[1:])
 
 
-def plan_time(bf16: bool, micro: int, iterations: int, goals: int = 1) -> tuple[float, float]:
-    policy = make_policy(plan_bf16=bf16, plan_microbatch=micro, cem_iterations=iterations, horizon=3, seed=0)
+def plan_time(bf16: bool, micro: int, iterations: int, goals: int = 1, kv_cache: bool = False) -> tuple[float, float]:
+    policy = make_policy(plan_bf16=bf16, plan_microbatch=micro, cem_iterations=iterations, horizon=3, seed=0,
+                         plan_kv_cache=kv_cache)
     cur, goal = torch.rand(goals, 3, 224, 224), torch.rand(goals, 3, 224, 224)
     policy.plan(cur[:1], goal[:1])  # warm-up (one-time allocations)
     best = float("inf")
@@ -92,6 +94,7 @@ def main():
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--threads", type=int, default=os.cpu_count())
     ap.add_argument("--repeats", type=int, default=2, help="timed repeats per CEM variant (min is printed)")
+    ap.add_argument("--kv-cache-only", action="store_true", help="only the ceiling and the key/value cache comparison")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     cfg = DeformWMConfig(device="cpu")
@@ -102,6 +105,10 @@ def main():
     f32, bf = matmul_gflops(torch.float32), matmul_gflops(torch.bfloat16)
     print(f"matmul 2048^3: fp32 {f32:.0f} GFLOP/s, bf16 {bf:.0f} GFLOP/s; load average {os.getloadavg()[0]:.1f}", flush=True)
 
+    T, S, iters = 3, cfg.cem_samples, cfg.cem_iterations
+    plan_flops = S * iters * sum(dynamics_flops(cfg, min(k + 1, cfg.n_history)) for k in range(T))
+    if args.kv_cache_only:
+        return kv_cache_comparison(cfg, plan_flops)
     fwd = dynamics_flops(cfg, cfg.n_history)
     step_flops = 3 * fwd * 8  # forward + backward ~ 3x forward, batch 8 (encoder is negligible)
     for bf16 in (False, True):
@@ -110,8 +117,6 @@ def main():
               f"  -> 10 epochs x 25 steps (50 episodes x 4 frames): {250 * t / 60:.1f} min compute")
 
     # A plan from one frame: rollout step k sees k+1 real frames (padding is skipped).
-    T, S, iters = 3, cfg.cem_samples, cfg.cem_iterations
-    plan_flops = S * iters * sum(dynamics_flops(cfg, min(k + 1, cfg.n_history)) for k in range(T))
     print(f"CEM plan {S} x {iters}, T={T}: {plan_flops / 1e12:.2f} TFLOP")
     for bf16 in (True, False):
         for micro, label in ((64, "batched"), (1, "one sample at a time")):
@@ -129,6 +134,28 @@ def main():
         full = t * iters / ran
         print(f"  bf16, {goals} goals in one call, micro-batch {micro:2d}: ~{full:6.1f} s ({full / goals:.1f} s per goal, "
               f"{goals * plan_flops / full / 1e9:.0f} GFLOP/s)  [timed {ran} iterations]", flush=True)
+
+    kv_cache_comparison(cfg, plan_flops)
+
+
+def kv_cache_comparison(cfg: DeformWMConfig, plan_flops: float) -> None:
+    """The key/value cache: each rollout step computes only the new frame's tokens (attending the
+    cached frames), against the full recompute, in this same run."""
+    T, S, iters = 3, cfg.cem_samples, cfg.cem_iterations
+    cached_flops = S * iters * sum(cached_step_flops(cfg, k + 1) for k in range(T))
+    print(f"CEM plan with the key/value cache: {cached_flops / 1e12:.2f} TFLOP ({cached_flops / plan_flops:.2f}x)")
+    for micro in (16, 64):
+        base, _ = plan_time(True, micro, iters)
+        cached, _ = plan_time(True, micro, iters, kv_cache=True)
+        print(f"  bf16, micro-batch {micro:2d}: full recompute {base:5.1f} s, cached {cached:5.1f} s per plan "
+              f"-> {cached / base:.2f}x the time (target <= 0.40x)", flush=True)
+
+
+def cached_step_flops(cfg: DeformWMConfig, frames: int) -> float:
+    """FLOPs of one cached step: the newest frame's tokens, attending `frames` frames of keys."""
+    n, d = cfg.n_patches, cfg.width
+    per_token_layer = 4 * d * d + 2 * d * cfg.mlp_dim + 2 * frames * n * d
+    return 2.0 * n * (cfg.depth * per_token_layer + 2 * d * cfg.latent_dim)
 
 if __name__ == "__main__":
     main()

@@ -27,7 +27,6 @@ from tqdm import tqdm
 from deform_dataset.cli import parse, run_main
 from deform_dataset.config import EpisodeConfig, GripConfig, RenderConfig, SimConfig
 from deform_dataset.distributed import RayArgs, check_executor, select_episodes
-from deform_dataset.episodes import ACTION_NAMES, STATE_NAMES, Episode
 from deform_dataset.terminal import chatter_to
 
 TASK = "squeeze the plasticine cube"
@@ -104,6 +103,8 @@ def splits(cfg: ExportConfig) -> dict[str, str]:
 
 
 def features(cfg: ExportConfig, action_names: list[str]) -> dict:
+    from deform_dataset.episodes import STATE_NAMES
+
     s = cfg.render.out_size
     return {
         IMAGE_KEY: {"dtype": "video", "shape": (s, s, 3), "names": ["height", "width", "channels"]},
@@ -165,6 +166,10 @@ def simulate_all(cfg: ExportConfig, cache: Path) -> None:
 def write_datasets(cfg: ExportConfig, cache: Path, grip_root: Path, frames_root: Path | None) -> dict:
     from lerobot.configs.video import RGBEncoderConfig
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    # Imported here, not at the top: episodes imports Taichi, whose runtime thread once aborted
+    # `deform-export --verify` (files only) at exit.
+    from deform_dataset.episodes import ACTION_NAMES, STATE_NAMES, Episode
 
     encoder = RGBEncoderConfig(vcodec=cfg.vcodec)
     grip_ds = LeRobotDataset.create(cfg.repo_id, fps=cfg.episode.grip_fps, features=features(cfg, ACTION_NAMES),

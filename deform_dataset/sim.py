@@ -152,6 +152,7 @@ class PlasticineSim:
         self.C = ti.Matrix.field(3, 3, ti.f32, c.n_particles)
         self.F = ti.Matrix.field(3, 3, ti.f32, c.n_particles)
         self.V = ti.Matrix.field(3, 3, ti.f32, c.n_particles)  # right singular vectors of F (warm start)
+        self.affine = ti.Matrix.field(3, 3, ti.f32, c.n_particles)  # stress + C, from stress() to p2g()
         # (momentum, mass) / p_mass per node in one 16-byte vector: one load + store per scatter
         self.grid_mm = ti.Vector.field(4, ti.f32, (n, n, n))
         # Particles sorted into 4x4-cell columns (tiles) in 4 colours, refreshed every env step.
@@ -275,6 +276,7 @@ class PlasticineSim:
         box = (*lo.tolist(), *hi.tolist())
         for _ in range(self.cfg.substeps):
             self.clear_grid(*box)
+            self.stress()
             for colour, n_tiles in enumerate(tiles_per_colour):
                 if n_tiles:
                     self.p2g(colour, n_tiles)
@@ -336,6 +338,30 @@ class PlasticineSim:
             self.grid_mm[I] = ti.Vector.zero(ti.f32, 4)
 
     @ti.kernel
+    def stress(self):
+        """Every particle's deformation update and its affine momentum matrix (stress + APIC C):
+        the expensive half of P2G, independent per particle, so it uses every thread."""
+        dt, inv_dx, mu, lam = self.dt, 1.0 / self.dx, self.mu, self.lam
+        stress_scale = -dt * 4 * inv_dx * inv_dx * self.inv_density  # p_vol / p_mass = 1 / density
+        for p in self.x:
+            F = (ti.Matrix.identity(ti.f32, 3) + dt * self.C[p]) @ self.F[p]
+            U, sig, V = warm_started_svd(F, self.V[p])
+            self.V[p] = V
+            # von Mises on the Hencky strain: project the deviatoric log-strain onto the yield surface.
+            eps = ti.log(ti.max(sig, 0.05))
+            dev = eps - eps.sum() / 3
+            excess = dev.norm() - self.yield_stress / (2 * mu)
+            if excess > 0:
+                eps -= excess / dev.norm() * dev
+                sig = ti.exp(eps)
+                F = U @ ti.Matrix([[sig[0], 0, 0], [0, sig[1], 0], [0, 0, sig[2]]]) @ V.transpose()
+            self.F[p] = F
+            J = sig[0] * sig[1] * sig[2]
+            # Fixed corotated Kirchhoff stress 2 mu (F - R) F^T + lam J (J - 1) I, with R = U V^T.
+            kirchhoff = 2 * mu * (F - U @ V.transpose()) @ F.transpose() + ti.Matrix.identity(ti.f32, 3) * lam * J * (J - 1)
+            self.affine[p] = stress_scale * kirchhoff + self.C[p]
+
+    @ti.kernel
     def p2g(self, colour: ti.i32, n_tiles: ti.i32):
         """Scatter the particles of one tile colour: one thread per tile, plain (non-atomic) adds.
 
@@ -344,8 +370,7 @@ class PlasticineSim:
         contributions in a fixed order (colour, then particle index): bit-identical for any
         thread count, and no atomic read-modify-writes (those were half of p2g's time).
         """
-        dt, inv_dx, mu, lam = self.dt, 1.0 / self.dx, self.mu, self.lam
-        stress_scale = -dt * 4 * inv_dx * inv_dx * self.inv_density  # p_vol / p_mass = 1 / density
+        inv_dx = 1.0 / self.dx
         ti.loop_config(block_dim=1)  # a handful of heavy tiles: hand them out one at a time
         for t in range(n_tiles):
             start, count = self.tile_start[colour, t], self.tile_count[colour, t]
@@ -355,23 +380,7 @@ class PlasticineSim:
                 base = ti.cast(Xp - 0.5, ti.i32)
                 fx = Xp - base
                 w = [0.5 * (1.5 - fx) ** 2, 0.75 - (fx - 1) ** 2, 0.5 * (fx - 0.5) ** 2]
-                F = (ti.Matrix.identity(ti.f32, 3) + dt * self.C[p]) @ self.F[p]
-                U, sig, V = warm_started_svd(F, self.V[p])
-                self.V[p] = V
-                # von Mises on the Hencky strain: project the deviatoric log-strain onto the yield surface.
-                eps = ti.log(ti.max(sig, 0.05))
-                dev = eps - eps.sum() / 3
-                excess = dev.norm() - self.yield_stress / (2 * mu)
-                if excess > 0:
-                    eps -= excess / dev.norm() * dev
-                    sig = ti.exp(eps)
-                    F = U @ ti.Matrix([[sig[0], 0, 0], [0, sig[1], 0], [0, 0, sig[2]]]) @ V.transpose()
-                self.F[p] = F
-                J = sig[0] * sig[1] * sig[2]
-                # Fixed corotated Kirchhoff stress 2 mu (F - R) F^T + lam J (J - 1) I, with R = U V^T.
-                kirchhoff = 2 * mu * (F - U @ V.transpose()) @ F.transpose() + ti.Matrix.identity(ti.f32, 3) * lam * J * (J - 1)
-                affine = stress_scale * kirchhoff + self.C[p]
-                vp = self.v[p]
+                affine, vp = self.affine[p], self.v[p]
                 for i, j, k in ti.static(ti.ndrange(3, 3, 3)):
                     offset = ti.Vector([i, j, k])
                     weight = w[i][0] * w[j][1] * w[k][2]

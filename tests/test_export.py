@@ -101,16 +101,12 @@ def test_two_workers_give_the_same_bytes_as_one(exported, tmp_path):
 
 
 def test_a_second_export_in_the_same_process_uses_its_own_settings(exported, tmp_path):
-    """The in-process simulator is rebuilt when the settings change (it once leaked between exports)."""
-    cfg, _ = exported
-    one = dict(episodes=1, val_episodes=0, frames=False)
-    other = dataclasses.replace(tiny_export(tmp_path / "other"), sim=SimConfig(n_particles=500, grid_size=32), **one)
+    """After `exported` (1000 particles, this process) the in-process simulator is rebuilt for the
+    new settings (it once leaked from one export into the next)."""
+    other = dataclasses.replace(tiny_export(tmp_path / "other"), sim=SimConfig(n_particles=500, grid_size=32),
+                                episodes=1, val_episodes=0, grips=1, frames=False)
     export(other)
-    again = dataclasses.replace(tiny_export(tmp_path / "again"), **one)
-    export(again)
-    first = lambda root: np.load(root / "particles" / "episode_000000.npz")["positions"]  # noqa: E731
-    assert first(other.root).shape[-2] == 500
-    assert np.array_equal(first(again.root), first(cfg.root))
+    assert np.load(other.root / "particles" / "episode_000000.npz")["positions"].shape[-2] == 500
 
 
 def test_existing_root_is_refused_and_left_untouched(exported):

@@ -1,5 +1,7 @@
 """CEM planner: finds known optima, respects bounds, batches goals; the policy's plan API."""
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -86,6 +88,42 @@ def test_microbatching_does_not_change_costs():
     pb, ib = b.plan(cur, goal)
     np.testing.assert_allclose(ia["cem_costs"], ib["cem_costs"], rtol=1e-4, atol=1e-6)
     np.testing.assert_allclose(pa, pb, atol=1e-5)
+
+
+@pytest.mark.parametrize("bf16", [False, True])
+def test_cached_rollouts_plan_like_the_full_recompute(bf16):
+    """The planner's key/value cache (dynamics.step) against recomputing every frame: the same
+    predictions from a history of 1 and of 2 frames, and the same CEM costs and plan."""
+    torch.manual_seed(0)
+    cached = DeformWMPolicy(tiny_config(seed=5, plan_bf16=bf16, horizon=3, n_history=3)).eval()
+    for dyn in cached.members:  # the zero-initialised delta head would predict "no change" either way
+        torch.nn.init.normal_(dyn.head.weight, std=0.2)
+    full = DeformWMPolicy(tiny_config(seed=5, plan_bf16=bf16, horizon=3, n_history=3, plan_kv_cache=False)).eval()
+    full.load_state_dict(cached.state_dict())
+    z = torch.randn(4, 2, cached.config.n_patches, cached.config.latent_dim)
+    a = torch.rand(4, 3, 4) * 2 - 1
+    tol = dict(rtol=0.05, atol=0.05) if bf16 else dict(rtol=1e-5, atol=1e-5)
+    with torch.no_grad(), torch.autocast("cpu", torch.bfloat16, enabled=bf16):
+        for hist, acts in ((z[:, :1], a), (z, a[:, :2])):  # h + T - 1 = n_history: the cache covers it
+            got = cached._rollout_normalized(hist, a[:, :hist.shape[1] - 1], acts).float()
+            want = full._rollout_normalized(hist, a[:, :hist.shape[1] - 1], acts).float()
+            assert got.shape == (4, acts.shape[1], *z.shape[2:]) and not torch.equal(got[:, -1], hist[:, -1])
+            torch.testing.assert_close(got, want, **tol)
+    cur, goal = torch.rand(2, 3, 224, 224), torch.rand(2, 3, 224, 224)
+    (pa, ia), (pb, ib) = cached.plan(cur, goal), full.plan(cur, goal)
+    np.testing.assert_allclose(ia["cem_costs"], ib["cem_costs"], rtol=0.02 if bf16 else 1e-4, atol=1e-5)
+    if not bf16:  # bf16 rounding may swap two near-equal elites; the costs above bound the difference
+        np.testing.assert_allclose(pa, pb, atol=1e-5)
+
+
+def test_checkpoints_without_temporal_anchor_load_last_anchored(tmp_path):
+    policy = DeformWMPolicy(tiny_config())
+    policy.save_pretrained(tmp_path)
+    cfg = json.loads((tmp_path / "config.json").read_text())
+    assert cfg.pop("temporal_anchor") == "first"
+    (tmp_path / "config.json").write_text(json.dumps(cfg))
+    old = DeformWMPolicy.from_pretrained(tmp_path)
+    assert old.config.temporal_anchor == "last" and not old.dynamics.first_anchored
 
 
 def test_select_action_and_plan_agree_from_a_fresh_episode(policy):

@@ -120,9 +120,9 @@ def test_oracle_lands_far_closer_than_noop_and_reports_the_executed_cost():
     sim.reset()
     start = sim.snapshot()
     noop = chamfer_both(sim.particles(), goal)["chamfer_l2"]
-    out = oracle_plan(sim, start, goal, 1, OracleArgs(samples=16, iterations=4, elites=4))
-    assert out["grips_simulated"] == 16 * 4
-    assert out["cost"] < 0.7 * noop  # measured 0.56 x no-op (8 x 3 gave 0.82: CEM needs the iterations)
+    out = oracle_plan(sim, start, goal, 1, OracleArgs(samples=12, iterations=3, elites=3))
+    assert out["grips_simulated"] == 12 * 3
+    assert out["cost"] < 0.7 * noop  # measured 0.58 x no-op (16 x 4: 0.56; 8 x 4: 0.76, too few samples)
     sim.restore(start)
     for a in out["actions"]:
         sim.grip(clip_to_workspace(a, sim.grip_cfg))

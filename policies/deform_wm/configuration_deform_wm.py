@@ -25,6 +25,7 @@ from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
 ENCODERS = ("learned", "dinov2")
 SCHEDULES = ("constant", "cosine")
 CEM_COSTS = ("final", "sum")
+TEMPORAL_ANCHORS = ("first", "last")
 
 
 @PreTrainedConfig.register_subclass("deform_wm")
@@ -84,6 +85,10 @@ class DeformWMConfig(PreTrainedConfig):
     # m of floor across the image. None: read from the dataset's meta/deform_sim.json when the
     # policy is built for training (simulator_meta.py); config.json then carries it.
     camera_view_size: float | None = None
+    # Temporal positions count from the first real frame of the window ("first"), so a rollout
+    # can cache every earlier frame's keys and values (plan_kv_cache); "last" (checkpoints from
+    # before 2026-12-14, which load as "last") puts the newest frame at the last position.
+    temporal_anchor: str = "first"
     predict_delta: bool = True  # dynamics predicts z_{t+1} - z_t (head zero-initialised: starts as "no change")
     train_bf16: bool = True  # bf16 autocast inside forward (AMX on CPU, ~2x); loss in fp32
     # Multi-step loss (TD-MPC2's latent consistency): also roll the dynamics open loop from the
@@ -111,6 +116,10 @@ class DeformWMConfig(PreTrainedConfig):
     cem_cost_pool: int = 2
     cem_disagreement_weight: float = 0.0  # ensemble_size > 1 only
     plan_bf16: bool = True  # bf16 autocast for planning, rollouts and the frozen encoder
+    # Rollouts keep each frame's keys and values and compute only the new frame per step (the same
+    # predictions, ~2x fewer FLOPs at T = 3); needs temporal_anchor="first" and a rollout that fits
+    # in n_history frames, else the full recompute runs (False: always, e.g. as a benchmark baseline).
+    plan_kv_cache: bool = True
     plan_microbatch: int = 16  # rollouts per forward (goals x samples flattened); 16 measured best (benchmarks)
     warm_start: bool = True
     seed: int | None = None  # planner RNG seed; None: torch's global RNG
@@ -131,6 +140,8 @@ class DeformWMConfig(PreTrainedConfig):
             raise ValueError(f"policy.optimizer_schedule={self.optimizer_schedule!r}: expected one of {SCHEDULES}")
         if self.cem_cost not in CEM_COSTS:
             raise ValueError(f"policy.cem_cost={self.cem_cost!r}: expected one of {CEM_COSTS}")
+        if self.temporal_anchor not in TEMPORAL_ANCHORS:
+            raise ValueError(f"policy.temporal_anchor={self.temporal_anchor!r}: expected one of {TEMPORAL_ANCHORS}")
         if not 1 <= self.cem_cost_pool <= self.patches_per_side:
             raise ValueError(f"policy.cem_cost_pool={self.cem_cost_pool}: expected 1..{self.patches_per_side} "
                              f"(patches per side)")

@@ -10,6 +10,12 @@ running on the valid frames alone (placed at the LAST temporal positions, as tra
 at the front) gives the same outputs: the rollouts use this to skip padded tokens.
 Output at frame position i is the prediction of frame i+1 (teacher forcing in training); with
 ``predict_delta`` the head gives the change z_{i+1} - z_i, added to the input latent.
+
+Temporal positions are anchored at the first real frame (``first_anchored``: a frame's position
+is how many real frames precede it) or, in checkpoints from before that, at the newest frame.
+First-anchored, a frame's tokens never change once computed (they see only earlier frames, at
+fixed positions), so a rollout can keep every layer's keys and values and compute only the new
+frame's tokens per step (``step``); last-anchored, every step shifts every position.
 """
 
 from __future__ import annotations
@@ -28,21 +34,26 @@ class Block(nn.Module):
         self.mlp = nn.Sequential(nn.Linear(width, mlp_dim), nn.GELU(), nn.Linear(mlp_dim, width),
                                  nn.Dropout(dropout))
 
-    def forward(self, x: torch.Tensor, attn_mask: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, attn_mask: torch.Tensor | None, past: tuple | None = None):
+        """x (B, n, d) -> (B, n, d) and this layer's keys and values (B, heads, L, d/heads), where
+        L counts ``past`` (the keys and values of earlier tokens, which x's queries also attend)."""
         b, n, d = x.shape
         q, k, v = self.qkv(self.norm1(x)).view(b, n, 3, self.heads, d // self.heads).permute(2, 0, 3, 1, 4)
+        if past is not None:
+            k, v = torch.cat([past[0], k], dim=2), torch.cat([past[1], v], dim=2)
         a = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask,
                                            dropout_p=self.dropout if self.training else 0.0)
         x = x + self.proj(a.transpose(1, 2).reshape(b, n, d))
-        return x + self.mlp(self.norm2(x))
+        return x + self.mlp(self.norm2(x)), (k, v)
 
 
 class LatentDynamics(nn.Module):
     def __init__(self, latent_dim: int, n_patches: int, n_history: int, action_dim: int, width: int,
                  depth: int, heads: int, mlp_dim: int, action_hidden: int, dropout: float = 0.0,
-                 predict_delta: bool = False, grip_features: int = 0):
+                 predict_delta: bool = False, grip_features: int = 0, first_anchored: bool = True):
         super().__init__()
         self.n_patches, self.n_history, self.predict_delta = n_patches, n_history, predict_delta
+        self.first_anchored = first_anchored
         self.latent_in = nn.Linear(latent_dim, width)
         self.spatial_pos = nn.Parameter(torch.randn(1, 1, n_patches, width) * 0.02)
         self.temporal_pos = nn.Parameter(torch.randn(1, n_history, 1, width) * 0.02)
@@ -82,13 +93,36 @@ class LatentDynamics(nn.Module):
             raise ValueError(f"dynamics got {f} frames x {n} patches; built for <= {self.n_history} x {self.n_patches}")
         if frame_valid is None:  # all frames real: one mask shared by the whole batch
             frame_valid = torch.ones(1, f, dtype=torch.bool, device=z.device)
-        x = self.latent_in(z) + self.spatial_pos + self.temporal_pos[:, self.n_history - f:]
-        x = x + self.action_encoder(actions)[:, :, None]
-        if self.grip_encoder is not None:
-            x = x + self.grip_encoder(grip_feats)
-        x = x.reshape(b, f * n, -1)
+        if self.first_anchored:  # position = real frames before this one (padding sits in front)
+            pos = self.temporal_pos[0, (frame_valid.long().cumsum(1) - 1).clamp_min(0)]  # (B|1, F, 1, W)
+        else:
+            pos = self.temporal_pos[:, self.n_history - f:]
+        x = self.embed(z, actions, grip_feats, pos).reshape(b, f * n, -1)
         mask = self.attention_mask(frame_valid)
         for block in self.blocks:
-            x = block(x, mask)
-        out = self.head(self.norm(x)).reshape(b, f, n, -1)
+            x, _ = block(x, mask)
+        return self.predict(z, x)
+
+    def embed(self, z, actions, grip_feats, pos) -> torch.Tensor:
+        x = self.latent_in(z) + self.spatial_pos + pos + self.action_encoder(actions)[:, :, None]
+        return x + self.grip_encoder(grip_feats) if self.grip_encoder is not None else x
+
+    def predict(self, z: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        out = self.head(self.norm(x)).reshape(z.shape)
         return z + out if self.predict_delta else out
+
+    def step(self, z: torch.Tensor, actions: torch.Tensor, past: list | None = None,
+             grip_feats: torch.Tensor | None = None) -> tuple[torch.Tensor, list]:
+        """One more real frame: z (B, 1, N, D), actions (B, 1, A), past = the key/value list this
+        returned for the earlier frames (None for the first) -> (prediction (B, 1, N, D), the list
+        with this frame's keys and values added). The same outputs as forward() on all the frames."""
+        t = 0 if past is None else past[0][0].shape[2] // self.n_patches
+        if not self.first_anchored or t >= self.n_history:
+            raise ValueError(f"dynamics.step: frame {t} of a model with n_history={self.n_history}, "
+                             f"first_anchored={self.first_anchored}; use forward()")
+        x = self.embed(z, actions, grip_feats, self.temporal_pos[:, t : t + 1]).flatten(1, 2)
+        kv = []
+        for i, block in enumerate(self.blocks):
+            x, layer_kv = block(x, None, None if past is None else past[i])
+            kv.append(layer_kv)
+        return self.predict(z, x), kv

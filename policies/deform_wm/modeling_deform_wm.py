@@ -33,6 +33,7 @@ way LeRobot pads training windows (padded frames are invisible to the attention)
 from __future__ import annotations
 
 import hashlib
+import json
 import time
 from collections import OrderedDict, deque
 from contextlib import nullcontext
@@ -97,7 +98,7 @@ class DeformWMPolicy(PreTrainedPolicy):
             return LatentDynamics(
                 config.latent_dim, config.n_patches, config.n_history, len(config.action_low), config.width,
                 config.depth, config.n_heads, config.mlp_dim, config.action_embed_hidden, config.dropout,
-                config.predict_delta, 3 if config.gripper_frame_actions else 0)
+                config.predict_delta, 3 if config.gripper_frame_actions else 0, config.temporal_anchor == "first")
 
         self.dynamics = make_dynamics()
         centres = cell_centres_world(config.camera_view_size or 0.0, config.patches_per_side)
@@ -145,6 +146,11 @@ class DeformWMPolicy(PreTrainedPolicy):
         """LeRobot's loader, but strict (a missing tensor is an error, not a log line) and
         without reading ``encoder_weights``: a checkpoint already holds the DINOv2 weights.
         Also reads the checkpoint's deform_sim.json (its training data's simulator)."""
+        config_file = Path(pretrained_name_or_path) / "config.json"
+        if config_file.is_file() and "temporal_anchor" not in json.loads(config_file.read_text()):
+            # saved before the field existed, so trained last-anchored (also when make_policy passes the config)
+            kwargs["config"] = kwargs.get("config") or DeformWMConfig.from_pretrained(pretrained_name_or_path)
+            kwargs["config"].temporal_anchor = "last"
         cls._loading_checkpoint = True
         try:
             policy = super().from_pretrained(pretrained_name_or_path, strict=strict, **kwargs)
@@ -343,12 +349,27 @@ class DeformWMPolicy(PreTrainedPolicy):
         h-1 of them, actions (B, T, A) normalised grips from the last frame on -> (B, T, N, D).
         Only real frames enter the transformer (padding would be invisible anyway)."""
         n_hist = self.config.n_history
+        dyn = self.members[member]
+        if self.config.plan_kv_cache and dyn.first_anchored and z_hist.shape[1] + actions.shape[1] - 1 <= n_hist:
+            return self._rollout_cached(dyn, z_hist, a_hist, actions)
         zs, acts, preds = z_hist, a_hist, []
         for k in range(actions.shape[1]):
             acts = torch.cat([acts, actions[:, k : k + 1]], dim=1)
             nxt = self.predict_next(zs[:, -n_hist:], acts[:, -n_hist:], member=member)[:, -1]
             preds.append(nxt)
             zs = torch.cat([zs, nxt[:, None]], dim=1)
+        return torch.stack(preds, dim=1)
+
+    def _rollout_cached(self, dyn: LatentDynamics, z_hist: Tensor, a_hist: Tensor, actions: Tensor) -> Tensor:
+        """_rollout_normalized computing each frame's tokens once (dynamics.step keeps the keys and values)."""
+        feats = self.grip_features if self.config.gripper_frame_actions else (lambda a: None)
+        past, preds = None, []
+        for j in range(z_hist.shape[1] - 1):  # the history, with the grips that were applied
+            _, past = dyn.step(z_hist[:, j : j + 1], a_hist[:, j : j + 1], past, feats(a_hist[:, j : j + 1]))
+        z = z_hist[:, -1:]
+        for k in range(actions.shape[1]):
+            z, past = dyn.step(z, actions[:, k : k + 1], past, feats(actions[:, k : k + 1]))
+            preds.append(z[:, 0])
         return torch.stack(preds, dim=1)
 
     @torch.no_grad()
