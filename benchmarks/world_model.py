@@ -26,6 +26,8 @@ import torch  # noqa: E402
 
 from lerobot.configs.types import FeatureType, PolicyFeature  # noqa: E402
 
+from deform_dataset.config import RenderConfig  # noqa: E402
+
 from policies.deform_wm.configuration_deform_wm import DeformWMConfig  # noqa: E402
 from policies.deform_wm.modeling_deform_wm import DeformWMPolicy  # noqa: E402
 
@@ -48,6 +50,7 @@ def dynamics_flops(cfg: DeformWMConfig, frames: int) -> float:
 
 
 def make_policy(**kw) -> DeformWMPolicy:
+    kw.setdefault("camera_view_size", RenderConfig().view_size)  # what deform-export's meta would give
     cfg = DeformWMConfig(device="cpu", input_features={"observation.images.top": PolicyFeature(FeatureType.VISUAL, (3, 224, 224))},
                          output_features={"action": PolicyFeature(FeatureType.ACTION, (4,))}, **kw)
     return DeformWMPolicy(cfg)

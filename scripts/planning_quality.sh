@@ -5,6 +5,7 @@
 #   ms     the same data, --policy.multistep_weight=1
 #   dagger base's data + 25 on-policy episodes planned by base_s<seed> (225 grips = 11.5 min)
 #   ctl    base's data + 25 more random episodes (the same 11.5 min: is it the data or its source?)
+#   last   base with --policy.temporal_anchor=last (the default before the planner's key/value cache)
 # ~4 h of one core per configuration on this 2-core CPU. Results: $OUT/quality.md
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -38,11 +39,12 @@ evaluate() {  # evaluate NAME: the 3 seeds on both suites, on the baselines' goa
 for s in 0 1 2; do
   train base $s "$OUT/data60"
   train ms $s "$OUT/data60" --policy.multistep_weight=1.0
+  train last $s "$OUT/data60" --policy.temporal_anchor=last
   train ctl $s "$OUT/data85"
   [ -f "$OUT/data_r1_s$s/meta/info.json" ] || $BIN/deform-collect --policy.path="$OUT/train/base_s$s" \
     --dataset.root="$OUT/data60" --output_root="$OUT/data_r1_s$s" --goals.num=25
   train dagger $s "$OUT/data_r1_s$s"
 done
-for name in base ms ctl dagger; do evaluate $name; done
-$BIN/python -m eval.quality "$OUT"/eval_baselines/*/results.json "$OUT"/eval_{base,ms,ctl,dagger}/*/results.json \
+for name in base ms ctl dagger last; do evaluate $name; done
+$BIN/python -m eval.quality "$OUT"/eval_baselines/*/results.json "$OUT"/eval_{base,ms,ctl,dagger,last}/*/results.json \
   | tee "$OUT/quality.md"
