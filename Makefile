@@ -21,6 +21,7 @@ reproduce: $(STAMP)
 bench: $(STAMP)
 	$(VENV)/bin/python benchmarks/sim.py
 	$(VENV)/bin/python benchmarks/world_model.py
+	$(VENV)/bin/python benchmarks/scale.py
 
 clean:
 	rm -rf outputs
