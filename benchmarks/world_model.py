@@ -41,10 +41,11 @@ def matmul_gflops(dtype: torch.dtype, n: int = 2048, reps: int = 5) -> float:
     return 2 * n**3 * reps / (time.perf_counter() - t) / 1e9
 
 
-def dynamics_flops(cfg: DeformWMConfig, frames: int) -> float:
-    """FLOPs of one dynamics forward over `frames` frames (SDPA computes the full L x L)."""
-    n_tok, d = frames * cfg.n_patches, cfg.width
-    per_token_layer = 4 * d * d + 2 * d * cfg.mlp_dim + 2 * n_tok * d  # qkv+proj, MLP, QK^T + AV
+def dynamics_flops(cfg: DeformWMConfig, frames: int, key_frames: int | None = None) -> float:
+    """FLOPs of one dynamics forward computing `frames` frames' tokens that attend `key_frames`
+    frames (default: the same frames; SDPA computes the full L x L). A cached step is frames=1."""
+    n_tok, n_key, d = frames * cfg.n_patches, (key_frames or frames) * cfg.n_patches, cfg.width
+    per_token_layer = 4 * d * d + 2 * d * cfg.mlp_dim + 2 * n_key * d  # qkv+proj, MLP, QK^T + AV
     macs = n_tok * (cfg.depth * per_token_layer + 2 * d * cfg.latent_dim)
     return 2.0 * macs
 
@@ -145,7 +146,7 @@ def kv_cache_comparison(cfg: DeformWMConfig, plan_flops: float) -> None:
     """The key/value cache: each rollout step computes only the new frame's tokens (attending the
     cached frames), against the full recompute, in this same run."""
     T, S, iters = 3, cfg.cem_samples, cfg.cem_iterations
-    cached_flops = S * iters * sum(cached_step_flops(cfg, k + 1) for k in range(T))
+    cached_flops = S * iters * sum(dynamics_flops(cfg, 1, key_frames=k + 1) for k in range(T))
     print(f"CEM plan with the key/value cache: {cached_flops / 1e12:.2f} TFLOP ({cached_flops / plan_flops:.2f}x)")
     for micro in (16, 64):
         base, _ = plan_time(True, micro, iters)
@@ -153,12 +154,6 @@ def kv_cache_comparison(cfg: DeformWMConfig, plan_flops: float) -> None:
         print(f"  bf16, micro-batch {micro:2d}: full recompute {base:5.1f} s, cached {cached:5.1f} s per plan "
               f"-> {cached / base:.2f}x the time (target <= 0.40x)", flush=True)
 
-
-def cached_step_flops(cfg: DeformWMConfig, frames: int) -> float:
-    """FLOPs of one cached step: the newest frame's tokens, attending `frames` frames of keys."""
-    n, d = cfg.n_patches, cfg.width
-    per_token_layer = 4 * d * d + 2 * d * cfg.mlp_dim + 2 * frames * n * d
-    return 2.0 * n * (cfg.depth * per_token_layer + 2 * d * cfg.latent_dim)
 
 if __name__ == "__main__":
     main()

@@ -5,9 +5,9 @@ position embeddings + the action embedding of their frame (an MLP of the 4-d gri
 to every patch of that frame; optionally plus an MLP of each patch's position in the gripper's
 frame). Attention is frame-causal through PyTorch SDPA: a patch sees
 every patch of its own and earlier frames, and never a frame flagged as padding (its own
-frame stays visible so a padded row is never empty). Because padded frames are invisible,
-running on the valid frames alone (placed at the LAST temporal positions, as training pads
-at the front) gives the same outputs: the rollouts use this to skip padded tokens.
+frame stays visible so a padded row is never empty). Because padded frames are invisible and
+take no temporal position, running on the valid frames alone gives the same outputs: the
+rollouts use this to skip padded tokens.
 Output at frame position i is the prediction of frame i+1 (teacher forcing in training); with
 ``predict_delta`` the head gives the change z_{i+1} - z_i, added to the input latent.
 

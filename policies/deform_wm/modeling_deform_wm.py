@@ -204,8 +204,10 @@ class DeformWMPolicy(PreTrainedPolicy):
 
     def predict_next(self, z: Tensor, a: Tensor, frame_valid: Tensor | None = None, member: int = 0) -> Tensor:
         """Ensemble member ``member``'s dynamics on latents (B, F, N, D) and normalised grips (B, F, 4)."""
-        feats = self.grip_features(a) if self.config.gripper_frame_actions else None
-        return self.members[member](z, a, frame_valid, feats)
+        return self.members[member](z, a, frame_valid, self._dynamics_grip_features(a))
+
+    def _dynamics_grip_features(self, a: Tensor) -> Tensor | None:
+        return self.grip_features(a) if self.config.gripper_frame_actions else None
 
     def open_loop(self, z: Tensor, a: Tensor, valid: Tensor, member: int = 0) -> tuple[Tensor, Tensor]:
         """Teacher-forced and open-loop predictions of a training window: z (B, h, N, D) input frames,
@@ -362,7 +364,7 @@ class DeformWMPolicy(PreTrainedPolicy):
 
     def _rollout_cached(self, dyn: LatentDynamics, z_hist: Tensor, a_hist: Tensor, actions: Tensor) -> Tensor:
         """_rollout_normalized computing each frame's tokens once (dynamics.step keeps the keys and values)."""
-        feats = self.grip_features if self.config.gripper_frame_actions else (lambda a: None)
+        feats = self._dynamics_grip_features
         past, preds = None, []
         for j in range(z_hist.shape[1] - 1):  # the history, with the grips that were applied
             _, past = dyn.step(z_hist[:, j : j + 1], a_hist[:, j : j + 1], past, feats(a_hist[:, j : j + 1]))
