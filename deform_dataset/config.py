@@ -219,3 +219,16 @@ def config_from_dict(cls, data: dict, where: str):
             value = tuple(value)  # JSON turned the tuple ranges into lists
         kwargs[key] = value
     return cls(**kwargs)
+
+
+EXPORT_PARTS = {"sim": SimConfig, "grip": GripConfig, "render": RenderConfig}
+
+
+def export_settings_with_defaults(export: dict, where: str) -> dict:
+    """An export's recorded settings with the simulator configs completed by today's defaults, so
+    a dataset recorded before a field existed (it then had the default's value) compares equal."""
+    out = dict(export)
+    for part, cls in EXPORT_PARTS.items():
+        if part in out:
+            out[part] = dataclasses.asdict(config_from_dict(cls, out[part], f"{where}: {part}"))
+    return out

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import draccus
 
+from deform_dataset.config import export_settings_with_defaults
 from deform_dataset.export import SIM_META, ExportConfig, check_target, episode_file, splits, write_card
 
 
@@ -66,7 +67,8 @@ def check_compatible(shards: list[Shard]) -> None:
     """Same export settings except the seed; episodes contiguous; validation episodes only at the end."""
     ref = shards[0]
     for s in shards[1:]:
-        a, b = dict(ref.meta["export"], seed=None), dict(s.meta["export"], seed=None)
+        a = dict(export_settings_with_defaults(ref.meta["export"], str(ref.root / SIM_META)), seed=None)
+        b = dict(export_settings_with_defaults(s.meta["export"], str(s.root / SIM_META)), seed=None)
         if a != b:
             diff = _differences(a, b)
             raise ValueError(f"--shards: {s.root} was made with other settings than {ref.root} "

@@ -30,6 +30,7 @@ from pathlib import Path
 import draccus
 import numpy as np
 
+from deform_dataset.config import export_settings_with_defaults
 from deform_dataset.export import SIM_META, ExportConfig, episode_file, write_datasets
 from eval.goals import COLLECT_SEED_BASE, GOAL_SEED_BASE, GoalSet, make_goal_set
 from eval.settings import config_from_dict
@@ -181,8 +182,10 @@ def append_episodes(src: Path, extra: Path, out: Path, provenance: dict, repo_id
     src, extra, out = Path(src), Path(extra), Path(out)
     meta, info = json.loads((src / SIM_META).read_text()), json.loads((src / "meta" / "info.json").read_text())
     extra_meta = json.loads((extra / SIM_META).read_text())
+    ours = export_settings_with_defaults(meta["export"], str(src / SIM_META))
+    theirs = export_settings_with_defaults(extra_meta["export"], str(extra / SIM_META))
     for key in ("sim", "grip", "render", "episode"):
-        if extra_meta["export"][key] != meta["export"][key]:
+        if theirs[key] != ours[key]:
             raise ValueError(f"{extra / SIM_META}: {key} settings differ from {src / SIM_META}; cannot append")
     n_src, n_extra = int(info["total_episodes"]), int(extra_meta["episodes"])
     staging = out.with_name(f".{out.name}.merging")

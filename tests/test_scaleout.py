@@ -143,6 +143,27 @@ def test_merge_refuses_shards_from_other_settings_or_with_gaps(reference, tmp_pa
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a", "b"]  # nothing half-written
 
 
+def test_datasets_recorded_before_a_setting_existed_append_like_its_default(reference, tmp_path):
+    """A dataset exported before `sim.boundary_cells` existed (then a literal 3) was refused as
+    'other settings' by deform-collect's append; it must compare as the default, and only that."""
+    from eval.collect import append_episodes
+
+    old = tmp_path / "old"
+    shutil.copytree(reference.root, old)
+    meta_path = old / "meta" / "deform_sim.json"
+    meta = json.loads(meta_path.read_text())
+    assert meta["export"]["sim"].pop("boundary_cells") == SimConfig().boundary_cells
+    meta_path.write_text(json.dumps(meta))
+    append_episodes(reference.root, old, tmp_path / "both", {"offline": "test"})
+    n = json.loads((reference.root / "meta" / "info.json").read_text())["total_episodes"]
+    assert json.loads((tmp_path / "both" / "meta" / "info.json").read_text())["total_episodes"] == 2 * n
+    meta["export"]["sim"]["boundary_cells"] = 4
+    meta_path.write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match="sim settings differ"):
+        append_episodes(reference.root, old, tmp_path / "other", {"offline": "test"})
+    assert not (tmp_path / "other").exists()
+
+
 @pytest.mark.slow
 def test_accelerate_two_cpu_processes_train_a_checkpoint_that_plans(tiny_real_export, tmp_path):  # noqa: F811
     import torch
