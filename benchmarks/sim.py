@@ -92,6 +92,10 @@ def main() -> None:
         best = min(r["us_per_particle_substep"] for r in rs)
         name = "baseline (atomics, ti.svd, full grid)" if which == "baseline" else "deform_wm (coloured tiles, warm SVD)"
         print(f"{name:<44}{threads:>8}{best:>30.3f}")
+    best = {k: min(r["us_per_particle_substep"] for r in rs) for k, rs in rows.items()}
+    print(f"deform_wm / baseline, 1 thread: {best[('deform_wm', 1)] / best[('baseline', 1)]:.2f}x; "
+          f"2 threads vs 1: deform_wm {best[('deform_wm', 1)] / best[('deform_wm', 2)]:.2f}x, "
+          f"baseline {best[('baseline', 1)] / best[('baseline', 2)]:.2f}x")
     ours = rows[("deform_wm", 1)]
     print(f"\nseconds per simulated grip (40 env steps, 1 thread): {min(r['s_per_grip'] for r in ours):.2f}")
     print(f"render 512^2 + downsample to 224 (1 thread): {min(r['render_ms'] for r in ours):.1f} ms per frame")

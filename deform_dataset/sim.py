@@ -185,6 +185,7 @@ class PlasticineSim:
         eye = np.tile(np.eye(3, dtype=np.float32), (self.cfg.n_particles, 1, 1))
         self.F.from_numpy(eye)
         self.V.from_numpy(eye)
+        self.grid_mm.fill(0)  # grid_update keeps it zeroed after every substep; an interrupted one may not
         self.park_fingers()
 
     def snapshot(self) -> dict[str, np.ndarray]:
@@ -196,6 +197,7 @@ class PlasticineSim:
     def restore(self, snap: dict[str, np.ndarray]) -> None:
         for key in ("x", "v", "C", "F", "V"):
             getattr(self, key).from_numpy(snap[key])
+        self.grid_mm.fill(0)
         self.set_fingers(snap["fingers"])
 
     def set_particles(self, world_xyz: np.ndarray) -> None:
@@ -274,14 +276,17 @@ class PlasticineSim:
         lo, hi = self.active_box(where)
         tiles_per_colour = self.sort_into_tiles()
         box = (*lo.tolist(), *hi.tolist())
-        for _ in range(self.cfg.substeps):
-            self.clear_grid(*box)
-            self.stress()
+        # Every kernel launch costs ~0.1 ms here (Taichi's thread pool hands each task to a worker),
+        # as much as a kernel's work at 10k particles. So a substep is 6 launches, not 9: g2p also
+        # computes the next substep's stress and moves the fingers, and grid_update leaves the
+        # grid zeroed for the next p2g.
+        self.stress()
+        for s in range(self.cfg.substeps):
             for colour, n_tiles in enumerate(tiles_per_colour):
                 if n_tiles:
                     self.p2g(colour, n_tiles)
             self.grid_update(*box)
-            self.g2p()
+            self.g2p(s < self.cfg.substeps - 1)
 
     def sort_into_tiles(self) -> list[int]:
         """Counting sort of the particles by (colour, tile); stable, so the order is deterministic."""
@@ -333,33 +338,33 @@ class PlasticineSim:
 
     # ---- MLS-MPM kernels -------------------------------------------------------------------------
     @ti.kernel
-    def clear_grid(self, x0: ti.i32, y0: ti.i32, z0: ti.i32, x1: ti.i32, y1: ti.i32, z1: ti.i32):
-        for I in ti.grouped(ti.ndrange((x0, x1), (y0, y1), (z0, z1))):
-            self.grid_mm[I] = ti.Vector.zero(ti.f32, 4)
-
-    @ti.kernel
     def stress(self):
-        """Every particle's deformation update and its affine momentum matrix (stress + APIC C):
+        """The first substep's stress of an env step; g2p computes the others."""
+        for p in self.x:
+            self.particle_stress(p)
+
+    @ti.func
+    def particle_stress(self, p):
+        """A particle's deformation update and its affine momentum matrix (stress + APIC C):
         the expensive half of P2G, independent per particle, so it uses every thread."""
         dt, inv_dx, mu, lam = self.dt, 1.0 / self.dx, self.mu, self.lam
         stress_scale = -dt * 4 * inv_dx * inv_dx * self.inv_density  # p_vol / p_mass = 1 / density
-        for p in self.x:
-            F = (ti.Matrix.identity(ti.f32, 3) + dt * self.C[p]) @ self.F[p]
-            U, sig, V = warm_started_svd(F, self.V[p])
-            self.V[p] = V
-            # von Mises on the Hencky strain: project the deviatoric log-strain onto the yield surface.
-            eps = ti.log(ti.max(sig, 0.05))
-            dev = eps - eps.sum() / 3
-            excess = dev.norm() - self.yield_stress / (2 * mu)
-            if excess > 0:
-                eps -= excess / dev.norm() * dev
-                sig = ti.exp(eps)
-                F = U @ ti.Matrix([[sig[0], 0, 0], [0, sig[1], 0], [0, 0, sig[2]]]) @ V.transpose()
-            self.F[p] = F
-            J = sig[0] * sig[1] * sig[2]
-            # Fixed corotated Kirchhoff stress 2 mu (F - R) F^T + lam J (J - 1) I, with R = U V^T.
-            kirchhoff = 2 * mu * (F - U @ V.transpose()) @ F.transpose() + ti.Matrix.identity(ti.f32, 3) * lam * J * (J - 1)
-            self.affine[p] = stress_scale * kirchhoff + self.C[p]
+        F = (ti.Matrix.identity(ti.f32, 3) + dt * self.C[p]) @ self.F[p]
+        U, sig, V = warm_started_svd(F, self.V[p])
+        self.V[p] = V
+        # von Mises on the Hencky strain: project the deviatoric log-strain onto the yield surface.
+        eps = ti.log(ti.max(sig, 0.05))
+        dev = eps - eps.sum() / 3
+        excess = dev.norm() - self.yield_stress / (2 * mu)
+        if excess > 0:
+            eps -= excess / dev.norm() * dev
+            sig = ti.exp(eps)
+            F = U @ ti.Matrix([[sig[0], 0, 0], [0, sig[1], 0], [0, 0, sig[2]]]) @ V.transpose()
+        self.F[p] = F
+        J = sig[0] * sig[1] * sig[2]
+        # Fixed corotated Kirchhoff stress 2 mu (F - R) F^T + lam J (J - 1) I, with R = U V^T.
+        kirchhoff = 2 * mu * (F - U @ V.transpose()) @ F.transpose() + ti.Matrix.identity(ti.f32, 3) * lam * J * (J - 1)
+        self.affine[p] = stress_scale * kirchhoff + self.C[p]
 
     @ti.kernel
     def p2g(self, colour: ti.i32, n_tiles: ti.i32):
@@ -427,6 +432,7 @@ class PlasticineSim:
         for I in ti.grouped(ti.ndrange((x0, x1), (y0, y1), (z0, z1))):
             v = ti.Vector.zero(ti.f32, 3)
             mm = self.grid_mm[I]
+            self.grid_mm[I] = ti.Vector.zero(ti.f32, 4)  # zeroed for the next substep's p2g
             if mm[3] > 0:
                 v = ti.Vector([mm[0], mm[1], mm[2]]) / mm[3]
                 v[2] -= self.dt * self.gravity
@@ -446,7 +452,7 @@ class PlasticineSim:
             self.grid_v[I] = v
 
     @ti.kernel
-    def g2p(self):
+    def g2p(self, next_stress: ti.template()):
         inv_dx = 1.0 / self.dx
         for p in self.x:
             Xp = self.x[p] * inv_dx
@@ -463,8 +469,11 @@ class PlasticineSim:
                 new_C += 4 * inv_dx * weight * g_v.outer_product(offset - fx)
             self.v[p], self.C[p] = new_v, new_C
             self.x[p] += self.dt * new_v
-        for f in range(2):
-            self.finger_pos[f] += self.dt * self.finger_vel[f]
+            if ti.static(next_stress):
+                self.particle_stress(p)
+            if p == 0:  # one iteration moves the fingers: a serial loop would be one more launch
+                for f in ti.static(range(2)):
+                    self.finger_pos[f] += self.dt * self.finger_vel[f]
 
     # ---- images ------------------------------------------------------------------------------
     def render(self) -> np.ndarray:

@@ -32,8 +32,9 @@ def strip_extent(points, action: GripAction) -> float:
 
 def test_grid_mass_equals_particle_mass(sim):
     sim.reset()
-    lo, hi = sim.active_box("test")
-    sim.clear_grid(*lo.tolist(), *hi.tolist())
+    sim.env_step("warm-up")
+    # p2g adds to the grid without clearing it first: every substep's grid_update must leave it zeroed.
+    assert not sim.grid_mm.to_numpy().any()
     for colour, n in enumerate(sim.sort_into_tiles()):
         if n:
             sim.p2g(colour, n)
