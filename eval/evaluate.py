@@ -45,6 +45,7 @@ from eval.metrics import SHAPE_METRICS
 from eval.rollout import GripExecutor, Rollout, score
 from eval.settings import GripOverrides, RenderOverrides, SimOverrides, SimSettings, given, load_settings
 from policies import cli
+from policies.deform_wm.planner import CEM_PICKS
 
 log = logging.getLogger("deform-eval")
 SUITE_NUM = 15  # goals per suite: 5 cannot resolve the millimetre differences between planners
@@ -90,6 +91,7 @@ class PlanArgs:
     elites: int | None = None
     cost_pool: int | None = None  # policy.cem_cost_pool override (patch window averaged before the cost)
     disagreement_weight: float | None = None  # policy.cem_disagreement_weight override (ensembles)
+    pick: str | None = None  # policy.cem_pick override: "best" (lowest-cost sample) | "mean" (final elite mean)
     seed: int = 0
 
 
@@ -173,6 +175,8 @@ def check_numeric_flags(args: EvalConfig) -> None:
     _at_least("--goals.num", args.goals.num)
     _at_least("--goals.min_grips", args.goals.min_grips)
     _at_least("--goals.seed_base", args.goals.seed_base, 0)
+    if p.pick is not None and p.pick not in CEM_PICKS:
+        raise ValueError(f"--plan.pick={p.pick!r}: expected one of {CEM_PICKS}")
     if p.disagreement_weight is not None and p.disagreement_weight < 0:
         raise ValueError(f"--plan.disagreement_weight={p.disagreement_weight}: expected >= 0")
     args.oracle.validate()
@@ -206,6 +210,7 @@ def load_policy(ckpt: Path, args: EvalConfig):
                          f"(patches per side of {ckpt})")
     if p.disagreement_weight is not None:
         c.cem_disagreement_weight = p.disagreement_weight
+    c.cem_pick = c.cem_pick if p.pick is None else p.pick
     c.seed = p.seed
     torch.manual_seed(p.seed)
     return policy

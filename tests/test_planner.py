@@ -56,6 +56,27 @@ def test_warm_start_uses_the_given_mean():
     assert res.best_cost.item() == pytest.approx(0.0, abs=1e-9)  # sample 0 is the (warm) mean
 
 
+def test_pick_mean_returns_the_final_mean_with_its_own_cost():
+    g = torch.Generator().manual_seed(0)
+    target = torch.rand(4, 3, 4, generator=g) * 1.2 - 0.6
+    calls = []
+
+    def cost(actions):
+        calls.append(actions.shape[1])
+        return (actions - target[:, None]).pow(2).sum(dim=(2, 3))
+
+    kw = dict(samples=8, iterations=3, elites=2)
+    best = cem_plan(cost, 4, 3, 4, generator=torch.Generator().manual_seed(1), **kw)
+    mean = cem_plan(cost, 4, 3, 4, pick="mean", generator=torch.Generator().manual_seed(1), **kw)
+    torch.testing.assert_close(mean.mean, best.mean)  # the same search, only the answer differs
+    torch.testing.assert_close(mean.best_actions, mean.mean.clamp(-1, 1))
+    assert not torch.equal(mean.best_actions, best.best_actions)
+    assert calls == [8] * 3 + [8] * 3 + [1]  # the mean is scored once more, as one sample per problem
+    torch.testing.assert_close(mean.best_cost, cost(mean.best_actions[:, None])[:, 0])
+    with pytest.raises(ValueError, match="pick='last'"):
+        cem_plan(cost, 1, 3, 4, pick="last")
+
+
 @pytest.fixture(scope="module")
 def policy():
     torch.manual_seed(0)

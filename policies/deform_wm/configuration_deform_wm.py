@@ -22,6 +22,8 @@ from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamWConfig
 from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
 
+from policies.deform_wm.planner import CEM_PICKS
+
 ENCODERS = ("learned", "dinov2")
 SCHEDULES = ("constant", "cosine")
 CEM_COSTS = ("final", "sum")
@@ -110,6 +112,9 @@ class DeformWMConfig(PreTrainedConfig):
     cem_min_std: float = 0.05
     cem_momentum: float = 0.0  # fraction of the previous mean/std kept at each update
     cem_cost: str = "final"  # "final": ||z_T - z_goal||^2, "sum": summed over the T steps
+    # The plan returned: "best", the lowest-cost sample seen; "mean", the final elite mean (less
+    # exposed to the model's errors: the best of 320 samples is the most overrated one).
+    cem_pick: str = "best"
     # Side of the square window of patches averaged before the cost (1: per-patch, the paper's).
     # Per-patch distances of the learned encoder are dominated by surface texture; averaging
     # 2 x 2 patches keeps the silhouette (benchmarks/latent_cost_alignment.py measures this).
@@ -140,6 +145,8 @@ class DeformWMConfig(PreTrainedConfig):
             raise ValueError(f"policy.optimizer_schedule={self.optimizer_schedule!r}: expected one of {SCHEDULES}")
         if self.cem_cost not in CEM_COSTS:
             raise ValueError(f"policy.cem_cost={self.cem_cost!r}: expected one of {CEM_COSTS}")
+        if self.cem_pick not in CEM_PICKS:
+            raise ValueError(f"policy.cem_pick={self.cem_pick!r}: expected one of {CEM_PICKS}")
         if self.temporal_anchor not in TEMPORAL_ANCHORS:
             raise ValueError(f"policy.temporal_anchor={self.temporal_anchor!r}: expected one of {TEMPORAL_ANCHORS}")
         if not 1 <= self.cem_cost_pool <= self.patches_per_side:

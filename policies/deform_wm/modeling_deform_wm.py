@@ -428,7 +428,7 @@ class DeformWMPolicy(PreTrainedPolicy):
         res = cem_plan(cost_fn, b, horizon, len(cfg.action_low), samples=cfg.cem_samples,
                        iterations=cfg.cem_iterations, elites=cfg.cem_elites, init_mean=init_mean,
                        init_std=cfg.cem_init_std, min_std=cfg.cem_min_std, momentum=cfg.cem_momentum,
-                       device=self.device, generator=gen)
+                       pick=cfg.cem_pick, device=self.device, generator=gen)
         return res.best_actions, {"cem_costs": res.iteration_costs, "final_cost": res.best_cost, "mean": res.mean}
 
     @torch.no_grad()

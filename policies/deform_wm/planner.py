@@ -5,8 +5,11 @@ samples are Gaussian around a per-problem mean and clipped to the box, so every 
 plan is a legal grip sequence. Each iteration evaluates all B x S sequences with ONE call of
 ``cost_fn`` (the caller batches the rollouts), keeps the top-k elites, and refits mean/std.
 Sample 0 of every iteration is the current mean itself, so the mean is always scored.
-Returns the best sequence seen over all iterations (its cost is known exactly) and the final
-mean (for warm-starting the next call).
+Returns the plan, its cost and the final mean (for warm-starting the next call). The plan is
+``pick="best"``, the lowest-cost sequence seen over all iterations, or ``pick="mean"``, the
+final mean (scored with one more call): with a learned cost the single best of hundreds of
+samples is also the one whose cost is most underestimated (the winner's curse), and the mean
+of the elites averages that error out.
 """
 
 from __future__ import annotations
@@ -15,11 +18,13 @@ from dataclasses import dataclass
 
 import torch
 
+CEM_PICKS = ("best", "mean")
+
 
 @dataclass
 class CEMResult:
-    best_actions: torch.Tensor  # (B, T, A) normalised, lowest cost seen
-    best_cost: torch.Tensor  # (B,)
+    best_actions: torch.Tensor  # (B, T, A) normalised: the plan (lowest cost seen, or the final mean)
+    best_cost: torch.Tensor  # (B,) its cost
     iteration_costs: torch.Tensor  # (B, iterations): best elite cost of each iteration
     mean: torch.Tensor  # (B, T, A) final mean, for a warm start
     std: torch.Tensor  # (B, T, A)
@@ -28,9 +33,11 @@ class CEMResult:
 @torch.no_grad()
 def cem_plan(cost_fn, n_problems: int, horizon: int, action_dim: int, *, samples: int = 16,
              iterations: int = 20, elites: int = 4, init_mean: torch.Tensor | None = None,
-             init_std: float = 1.0, min_std: float = 0.05, momentum: float = 0.0,
+             init_std: float = 1.0, min_std: float = 0.05, momentum: float = 0.0, pick: str = "best",
              device: torch.device | str = "cpu", generator: torch.Generator | None = None) -> CEMResult:
     """cost_fn: (B, S, T, A) normalised actions in [-1, 1] -> (B, S) costs (lower is better)."""
+    if pick not in CEM_PICKS:
+        raise ValueError(f"pick={pick!r}: expected one of {CEM_PICKS}")
     shape = (n_problems, horizon, action_dim)
     mean = torch.zeros(shape, device=device) if init_mean is None else init_mean.to(device).clone()
     std = torch.full(shape, float(init_std), device=device)
@@ -51,4 +58,7 @@ def cem_plan(cost_fn, n_problems: int, horizon: int, action_dim: int, *, samples
         new_std = elite.std(dim=1, unbiased=False) if elites > 1 else torch.zeros_like(std)
         mean = momentum * mean + (1 - momentum) * elite.mean(dim=1)
         std = (momentum * std + (1 - momentum) * new_std).clamp_min(min_std)
+    if pick == "mean":
+        best_actions = mean.clamp(-1.0, 1.0)
+        best_cost = cost_fn(best_actions[:, None]).float()[:, 0]
     return CEMResult(best_actions, best_cost, torch.stack(history, dim=1), mean, std)
