@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import logging
 import os
+import re
 import sys
 import time
 from collections.abc import Callable
@@ -92,6 +93,9 @@ class PlanArgs:
     cost_pool: int | None = None  # policy.cem_cost_pool override (patch window averaged before the cost)
     disagreement_weight: float | None = None  # policy.cem_disagreement_weight override (ensembles)
     pick: str | None = None  # policy.cem_pick override: "best" (lowest-cost sample) | "mean" (final elite mean)
+    # A name for these planner overrides, added to every policy's method name (deform_wm[learned]+LABEL@run),
+    # so runs of the same checkpoints with other planner settings stay apart in results and eval.quality.
+    label: str = ""
     seed: int = 0
 
 
@@ -175,6 +179,8 @@ def check_numeric_flags(args: EvalConfig) -> None:
     _at_least("--goals.num", args.goals.num)
     _at_least("--goals.min_grips", args.goals.min_grips)
     _at_least("--goals.seed_base", args.goals.seed_base, 0)
+    if p.label and not re.fullmatch(r"[A-Za-z0-9_.-]+", p.label):
+        raise ValueError(f"--plan.label={p.label!r}: expected letters, digits, '_', '.' or '-' only")
     if p.pick is not None and p.pick not in CEM_PICKS:
         raise ValueError(f"--plan.pick={p.pick!r}: expected one of {CEM_PICKS}")
     if p.disagreement_weight is not None and p.disagreement_weight < 0:
@@ -223,8 +229,8 @@ def policy_image_size(policy, ckpt: Path) -> int:
     return int(feat.shape[-1])
 
 
-def method_names(ckpts: list[Path], policies) -> list[str]:
-    names = [f"deform_wm[{p.config.encoder}]" for p in policies]
+def method_names(ckpts: list[Path], policies, label: str = "") -> list[str]:
+    names = [f"deform_wm[{p.config.encoder}]" + (f"+{label}" if label else "") for p in policies]
     if len(set(names)) < len(names):  # two checkpoints with the same encoder: add the run folder
         names = [f"{n}@{_run_name(c)}" for n, c in zip(names, ckpts, strict=True)]
     return names
@@ -300,7 +306,7 @@ def resolve(args: EvalConfig) -> Resolved:
             if getattr(goal_set, key) != spec[key]:
                 raise ValueError(f"--goals.path={args.goals.path} has {key}={getattr(goal_set, key)}, but the "
                                  f"{spec['suite']} suite at horizon {horizon} has {key}={spec[key]}")
-    return Resolved(out_dir, ckpts, policies, method_names(ckpts, policies), settings, run, goal_set, spec)
+    return Resolved(out_dir, ckpts, policies, method_names(ckpts, policies, args.plan.label), settings, run, goal_set, spec)
 
 
 # ---- 2. methods: (goal set, executor, settings) -> one GoalRun per goal --------------------------

@@ -115,6 +115,9 @@ def test_method_names_for_several_checkpoints():
     b = Path("/o/dinov2/checkpoints/000100/pretrained_model")
     assert method_names([a, b], [pol("learned"), pol("dinov2")]) == ["deform_wm[learned]", "deform_wm[dinov2]"]
     assert method_names([a, b], [pol("learned"), pol("learned")]) == ["deform_wm[learned]@learned", "deform_wm[learned]@dinov2"]
+    # --plan.label keeps a planner variant of the same checkpoints apart (eval.quality groups by name)
+    assert method_names([a, b], [pol("learned"), pol("learned")], "c64x30") == [
+        "deform_wm[learned]+c64x30@learned", "deform_wm[learned]+c64x30@dinov2"]
 
 
 def test_several_policy_path_flags_are_joined():
@@ -188,6 +191,8 @@ def test_checkpoint_without_its_simulator_is_refused(tmp_path, artefacts):
     ("--plan.iterations=-1", r"--plan.iterations=-1: expected >= 1"),
     ("--plan.horizon=0", r"--plan.horizon=0: expected >= 1"),
     ("--random.draws=0", r"--random.draws=0: expected >= 1"),
+    ("--plan.pick=last", r"--plan.pick='last': expected one of \('best', 'mean'\)"),
+    ("--plan.label=a/b", r"--plan.label='a/b': expected letters, digits"),
     ("--sim.n_particles=0", r"sim.n_particles=0: expected a positive particle count"),
     ("--render.view_size=0", r"render.view_size=0.0: expected > 0"),
 ])
