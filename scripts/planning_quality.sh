@@ -6,6 +6,10 @@
 #   dagger base's data + 25 on-policy episodes planned by base_s<seed> (225 grips = 11.5 min)
 #   ctl    base's data + 25 more random episodes (the same 11.5 min: is it the data or its source?)
 #   last   base with --policy.temporal_anchor=last (the default before the planner's key/value cache)
+#   px196  base at the policy's default input size, 196 px = 14 x 14 patches (the demo size: 112 px, 8 x 8)
+#   d210   base's data + 150 more random episodes (600 grips = 30.8 min: 4x the paper's interaction)
+#   and, with base's and px196's checkpoints, CEM 64 x 30 (--plan.label=c64x30) and the elite mean
+#   executed instead of the best sample (--plan.pick=mean, label mean)
 # ~4 h of one core per configuration on this 2-core CPU. Results: $OUT/quality.md
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -19,6 +23,10 @@ mkdir -p "$OUT"
   --val_episodes=10 --workers=2 $SIM
 [ -f "$OUT/extra25/meta/info.json" ] || $BIN/deform-export --root="$OUT/extra25" --repo_id=local/extra25 --seed=60 \
   --episodes=25 --val_episodes=0 --frames=false $SIM
+[ -f "$OUT/extra150/meta/info.json" ] || $BIN/deform-export --root="$OUT/extra150" --repo_id=local/extra150 --seed=85 \
+  --episodes=150 --val_episodes=0 --frames=false --workers=2 $SIM
+[ -f "$OUT/data210/meta/info.json" ] || $BIN/python -c "from eval.collect import append_episodes; \
+  append_episodes('$OUT/data60', '$OUT/extra150', '$OUT/data210', {'offline': 'random episodes, seeds 85-234'})"
 [ -f "$OUT/data85/meta/info.json" ] || $BIN/python -c "from eval.collect import append_episodes; \
   append_episodes('$OUT/data60', '$OUT/extra25', '$OUT/data85', {'offline': 'random episodes, seeds 60-84'})"
 
@@ -29,10 +37,11 @@ train() {  # train NAME SEED DATA [flags]
   $BIN/deform-train --dataset.repo_id=local/$(basename "$3") --dataset.root="$3" --output_dir="$run" --epochs=10 \
     --batch_size=8 --seed="$2" $MODEL "${@:4}"
 }
-evaluate() {  # evaluate NAME: the 3 seeds on both suites, on the baselines' goals
-  [ -f "$OUT/eval_$1/ood/results.json" ] && return
-  $BIN/deform-eval --policy.path="$OUT/train/$1_s0,$OUT/train/$1_s1,$OUT/train/$1_s2" --goals.suite=both \
-    --goals.path="$OUT/eval_baselines" --baselines=false --update_cards=false --output_dir="$OUT/eval_$1"
+evaluate() {  # evaluate NAME [TAG FLAGS...]: the 3 seeds on both suites, on the baselines' goals
+  local name=$1 tag=${2:-$1}
+  [ -f "$OUT/eval_$tag/ood/results.json" ] && return
+  $BIN/deform-eval --policy.path="$OUT/train/${name}_s0,$OUT/train/${name}_s1,$OUT/train/${name}_s2" --goals.suite=both \
+    --goals.path="$OUT/eval_baselines" --baselines=false --update_cards=false --output_dir="$OUT/eval_$tag" "${@:3}"
 }
 [ -f "$OUT/eval_baselines/ood/results.json" ] || $BIN/deform-eval --goals.suite=both --random.draws=2 \
   --output_dir="$OUT/eval_baselines" $SIM
@@ -41,10 +50,17 @@ for s in 0 1 2; do
   train ms $s "$OUT/data60" --policy.multistep_weight=1.0
   train last $s "$OUT/data60" --policy.temporal_anchor=last
   train ctl $s "$OUT/data85"
+  train px196 $s "$OUT/data60" --policy.encoder_input_size=196
+  train d210 $s "$OUT/data210"
   [ -f "$OUT/data_r1_s$s/meta/info.json" ] || $BIN/deform-collect --policy.path="$OUT/train/base_s$s" \
     --dataset.root="$OUT/data60" --output_root="$OUT/data_r1_s$s" --goals.num=25
   train dagger $s "$OUT/data_r1_s$s"
 done
-for name in base ms ctl dagger last; do evaluate $name; done
-$BIN/python -m eval.quality "$OUT"/eval_baselines/*/results.json "$OUT"/eval_{base,ms,ctl,dagger,last}/*/results.json \
+for name in base ms ctl dagger last px196 d210; do evaluate $name; done
+for name in base px196; do
+  evaluate $name ${name}_c64x30 --plan.samples=64 --plan.iterations=30 --plan.elites=16 --plan.label=c64x30
+done
+evaluate base base_mean --plan.pick=mean --plan.label=mean
+$BIN/python -m eval.quality "$OUT"/eval_baselines/*/results.json \
+  "$OUT"/eval_{base,ms,ctl,dagger,last,px196,d210,base_c64x30,px196_c64x30,base_mean}/*/results.json \
   | tee "$OUT/quality.md"
