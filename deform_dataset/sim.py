@@ -276,10 +276,10 @@ class PlasticineSim:
         lo, hi = self.active_box(where)
         tiles_per_colour = self.sort_into_tiles()
         box = (*lo.tolist(), *hi.tolist())
-        # Every kernel launch costs ~0.1 ms here (Taichi's thread pool hands each task to a worker),
-        # as much as a kernel's work at 10k particles. So a substep is 6 launches, not 9: g2p also
-        # computes the next substep's stress and moves the fingers, and grid_update leaves the
-        # grid zeroed for the next p2g.
+        # Every kernel task costs 50-100 us here (Taichi's thread pool hands each one to a worker),
+        # more than the grid kernels' own work at 10k particles. So a substep is 6 launches, not 9:
+        # g2p also computes the next substep's stress and moves the fingers, and grid_update
+        # leaves the grid zeroed for the next p2g.
         self.stress()
         for s in range(self.cfg.substeps):
             for colour, n_tiles in enumerate(tiles_per_colour):
