@@ -13,10 +13,8 @@ import dataclasses
 import typing
 from dataclasses import dataclass, field, make_dataclass
 
-from deform_dataset.config import GripConfig, RenderConfig, SimConfig, config_from_dict
+from deform_dataset.config import EXPORT_PARTS as PARTS, GripConfig, RenderConfig, SimConfig, config_from_dict
 from eval.goals import IGNORED_SIM_FIELDS, GoalSet, config_diff, plain_dict
-
-PARTS = {"sim": SimConfig, "grip": GripConfig, "render": RenderConfig}
 
 
 @dataclass
