@@ -48,23 +48,24 @@ class TopDownRenderer:
         self.smooth = ti.field(ti.f32, (s, s))
         self.rgb = ti.Vector.field(3, ti.u8, (s, s))
 
-    def render(self, x, offset: np.ndarray, fingers_xy: np.ndarray) -> np.ndarray:
-        """x: the particle field (simulation frame), offset: simulation frame -> world,
-        fingers_xy: (2, 2) world x, y of the two finger axes. Returns (S, S, 3) uint8."""
-        self.splat(x, offset[0], offset[1], offset[2])
+    def render(self, x, scene: int, offset: np.ndarray, fingers_xy: np.ndarray) -> np.ndarray:
+        """x: the particle field (scenes, N) (simulation frame), scene: which one to draw,
+        offset: simulation frame -> world, fingers_xy: (2, 2) world x, y of the two finger axes.
+        Returns (S, S, 3) uint8."""
+        self.splat(x, scene, offset[0], offset[1], offset[2])
         self.blur()
         self.shade(fingers_xy[0, 0], fingers_xy[0, 1], fingers_xy[1, 0], fingers_xy[1, 1])
         return self.rgb.to_numpy()
 
     @ti.kernel
-    def splat(self, x: ti.template(), ox: ti.f32, oy: ti.f32, oz: ti.f32):
+    def splat(self, x: ti.template(), scene: ti.i32, ox: ti.f32, oy: ti.f32, oz: ti.f32):
         s, half = self.cfg.image_size, self.cfg.view_size / 2
         r = self.splat_radius
         r_px = ti.cast(ti.ceil(r / self.pixel), ti.i32)
         for I in ti.grouped(self.height):
             self.height[I] = 0.0
-        for p in x:
-            wx, wy, wz = x[p][0] - ox, x[p][1] - oy, x[p][2] - oz
+        for p in range(x.shape[1]):
+            wx, wy, wz = x[scene, p][0] - ox, x[scene, p][1] - oy, x[scene, p][2] - oz
             col_c = ti.cast((wx + half) / self.pixel, ti.i32)
             row_c = ti.cast((half - wy) / self.pixel, ti.i32)
             for di, dj in ti.ndrange((-r_px, r_px + 1), (-r_px, r_px + 1)):

@@ -6,9 +6,13 @@ order (see `p2g`): bit-identical for any CPU thread count, and faster than atomi
 
 Internally the domain is [0, 1]^3 with z up; the world frame (what callers see) has its
 origin on the floor under the cube's centre: world = sim - (0.5, 0.5, floor_height).
+
+`scenes=B` simulates B independent copies (episodes, or a planner's candidate grips) in one set
+of kernels: every field has a leading scene axis. A kernel launch costs about as much as the
+grid work of a 10k-particle scene, so B scenes cost far less than B times one, and there is
+always enough parallel work for every thread. Each scene's result is bit-identical to
+simulating it alone (the per-node sums keep their order; see `p2g`).
 """
-
-
 
 import math
 from dataclasses import dataclass
@@ -132,13 +136,16 @@ def warm_started_svd(A, V_prev):
 @ti.data_oriented
 class PlasticineSim:
     def __init__(self, sim: SimConfig | None = None, grip: GripConfig | None = None,
-                 render: RenderConfig | None = None):
+                 render: RenderConfig | None = None, scenes: int = 1):
         from deform_dataset.render import TopDownRenderer
 
         self.cfg, self.grip_cfg = sim or SimConfig(), grip or GripConfig()
         self.cfg.validate()
+        if not (isinstance(scenes, int) and scenes >= 1):
+            raise ValueError(f"PlasticineSim(scenes={scenes!r}): expected an integer >= 1")
         init_taichi(self.cfg.arch, self.cfg.num_threads)
-        c, n = self.cfg, self.cfg.grid_size
+        c, n, B = self.cfg, self.cfg.grid_size, scenes
+        self.scenes, self.n_particles = B, c.n_particles
         self.n, self.dx, self.dt = n, c.dx, c.resolved_dt
         self.offset = np.array([0.5, 0.5, c.floor_height], dtype=np.float64)
         mat = c.material
@@ -147,24 +154,26 @@ class PlasticineSim:
         self.inv_density, self.gravity = 1.0 / mat.density, c.gravity
         self.floor_friction, self.finger_friction = c.floor_friction, c.finger_friction
         self.finger_radius, self.finger_length = self.grip_cfg.finger_radius, self.grip_cfg.finger_length
-        self.x = ti.Vector.field(3, ti.f32, c.n_particles)
-        self.v = ti.Vector.field(3, ti.f32, c.n_particles)
-        self.C = ti.Matrix.field(3, 3, ti.f32, c.n_particles)
-        self.F = ti.Matrix.field(3, 3, ti.f32, c.n_particles)
-        self.V = ti.Matrix.field(3, 3, ti.f32, c.n_particles)  # right singular vectors of F (warm start)
-        self.affine = ti.Matrix.field(3, 3, ti.f32, c.n_particles)  # stress + C, from stress() to p2g()
+        P = (B, c.n_particles)
+        self.x = ti.Vector.field(3, ti.f32, P)
+        self.v = ti.Vector.field(3, ti.f32, P)
+        self.C = ti.Matrix.field(3, 3, ti.f32, P)
+        self.F = ti.Matrix.field(3, 3, ti.f32, P)
+        self.V = ti.Matrix.field(3, 3, ti.f32, P)  # right singular vectors of F (warm start)
+        self.affine = ti.Matrix.field(3, 3, ti.f32, P)  # stress + C, from stress() to p2g()
         # (momentum, mass) / p_mass per node in one 16-byte vector: one load + store per scatter
-        self.grid_mm = ti.Vector.field(4, ti.f32, (n, n, n))
-        # Particles sorted into 4x4-cell columns (tiles) in 4 colours, refreshed every env step.
+        self.grid_mm = ti.Vector.field(4, ti.f32, (B, n, n, n))
+        # Particles sorted into 4x4-cell columns (tiles) in 4 colours, refreshed every env step;
+        # `order` holds scene * N + particle.
         self.tiles_per_side = -(-n // TILE)
-        self.order = ti.field(ti.i32, c.n_particles)
-        self.tile_start = ti.field(ti.i32, (4, self.tiles_per_side**2))
-        self.tile_count = ti.field(ti.i32, (4, self.tiles_per_side**2))
-        self.grid_v = ti.Vector.field(3, ti.f32, (n, n, n))
+        self.order = ti.field(ti.i32, B * c.n_particles)
+        self.tile_start = ti.field(ti.i32, (4, B * self.tiles_per_side**2))
+        self.tile_count = ti.field(ti.i32, (4, B * self.tiles_per_side**2))
+        self.grid_v = ti.Vector.field(3, ti.f32, (B, n, n, n))
         # Fingers: axis foot (x, y, z of the fingertip) and velocity, in sim coordinates.
-        self.finger_pos = ti.Vector.field(3, ti.f32, 2)
-        self.finger_vel = ti.Vector.field(3, ti.f32, 2)
-        self.bounds = ti.field(ti.i32, 7)  # min cell xyz, max cell xyz, NaN flag
+        self.finger_pos = ti.Vector.field(3, ti.f32, (B, 2))
+        self.finger_vel = ti.Vector.field(3, ti.f32, (B, 2))
+        self.bounds = ti.field(ti.i32, (B, 7))  # per scene: min cell xyz, max cell xyz, NaN flag
         self.renderer = TopDownRenderer(render or RenderConfig(), c.cube_size, c.n_particles, self.finger_radius)
         self.reset()
 
@@ -179,32 +188,43 @@ class PlasticineSim:
         return (lo + u * c.cube_size).astype(np.float32)
 
     def reset(self) -> None:
-        self.set_particles(self.initial_positions())
+        """Every scene back to the initial cube at rest, fingers parked."""
+        B, N = self.scenes, self.n_particles
+        self.x.from_numpy(np.broadcast_to(self.initial_positions() + self.offset, (B, N, 3)).astype(np.float32))
         self.v.fill(0)
         self.C.fill(0)
-        eye = np.tile(np.eye(3, dtype=np.float32), (self.cfg.n_particles, 1, 1))
+        eye = np.broadcast_to(np.eye(3, dtype=np.float32), (B, N, 3, 3)).copy()
         self.F.from_numpy(eye)
         self.V.from_numpy(eye)
         self.grid_mm.fill(0)  # grid_update keeps it zeroed after every substep; an interrupted one may not
         self.park_fingers()
 
-    def snapshot(self) -> dict[str, np.ndarray]:
-        """Everything a grip's outcome depends on (particle state and the parked fingers), so that
-        restore(snapshot()) followed by the same grips reproduces the same particles bit for bit."""
-        return {"x": self.x.to_numpy(), "v": self.v.to_numpy(), "C": self.C.to_numpy(), "F": self.F.to_numpy(),
-                "V": self.V.to_numpy(), "fingers": self.gripper_state()}
+    def snapshot(self, scene: int = 0) -> dict[str, np.ndarray]:
+        """Everything a grip's outcome depends on in one scene (particle state and the parked
+        fingers), so that restore(snapshot()) followed by the same grips reproduces the same
+        particles bit for bit."""
+        snap = {key: getattr(self, key).to_numpy()[scene] for key in ("x", "v", "C", "F", "V")}
+        return snap | {"fingers": self.gripper_state(scene)}
 
     def restore(self, snap: dict[str, np.ndarray]) -> None:
+        """Put one scene's snapshot into every scene (the start of a batch of candidate grips)."""
         for key in ("x", "v", "C", "F", "V"):
-            getattr(self, key).from_numpy(snap[key])
+            field = getattr(self, key)
+            field.from_numpy(np.broadcast_to(snap[key], field.shape + snap[key].shape[1:]).copy())
         self.grid_mm.fill(0)
-        self.set_fingers(snap["fingers"])
+        self.set_fingers(np.broadcast_to(snap["fingers"], (self.scenes, 5)))
 
     def set_particles(self, world_xyz: np.ndarray) -> None:
+        """Positions (N, 3) for every scene, or (B, N, 3) one per scene; world frame."""
+        world_xyz = np.broadcast_to(world_xyz, (self.scenes, self.n_particles, 3))
         self.x.from_numpy((world_xyz + self.offset).astype(np.float32))
 
-    def particles(self) -> np.ndarray:
-        """Particle positions, float32 (N, 3), world frame."""
+    def particles(self, scene: int = 0) -> np.ndarray:
+        """One scene's particle positions, float32 (N, 3), world frame."""
+        return self.all_particles()[scene]
+
+    def all_particles(self) -> np.ndarray:
+        """Every scene's particle positions, float32 (B, N, 3), world frame."""
         return (self.x.to_numpy().astype(np.float64) - self.offset).astype(np.float32)
 
     # ---- fingers ---------------------------------------------------------------------------
@@ -214,32 +234,36 @@ class PlasticineSim:
         return np.array([0.0, 0.0, g.z_range[1], 0.0, g.home_gap], dtype=np.float32)
 
     def park_fingers(self) -> None:
-        self.set_fingers(self.home_state())
+        self.set_fingers(np.broadcast_to(self.home_state(), (self.scenes, 5)))
 
-    def set_fingers(self, state, velocity_of_gap: float = 0.0) -> None:
-        """Place both fingers from a gripper state (x, y, z, r, gap); the gap may change at a rate."""
-        x, y, z, r, gap = map(float, state)
-        self.state = np.array([x, y, z, r, gap], dtype=np.float32)
-        axis = np.array([math.cos(r), math.sin(r), 0.0])
-        mid = np.array([x, y, z]) + self.offset
-        for i, sign in enumerate((-1.0, 1.0)):
-            self.finger_pos[i] = (mid + sign * gap / 2 * axis).tolist()
-            self.finger_vel[i] = (sign * velocity_of_gap / 2 * axis).tolist()
+    def set_fingers(self, states, velocity_of_gap=0.0) -> None:
+        """Place both fingers of every scene from its gripper state (x, y, z, r, gap): states (5,)
+        with one scene, or (B, 5); the gap may change at a rate (a scalar, or one per scene)."""
+        states = np.asarray(states, dtype=np.float64).reshape(self.scenes, 5)
+        self.state = states.astype(np.float32)
+        x, y, z, r, gap = states.T
+        axis = np.stack([np.cos(r), np.sin(r), np.zeros_like(r)], axis=1)  # (B, 3)
+        mid = np.stack([x, y, z], axis=1) + self.offset
+        sign = np.array([-1.0, 1.0])[None, :, None]  # (1, 2, 1): finger 0 on the -axis side
+        rate = np.broadcast_to(np.asarray(velocity_of_gap, dtype=np.float64), (self.scenes,))
+        # Positions are rounded to float32 from float64 exactly as per-element writes would.
+        self.finger_pos.from_numpy((mid[:, None] + sign * (gap / 2)[:, None, None] * axis[:, None]).astype(np.float32))
+        self.finger_vel.from_numpy((sign * (rate / 2)[:, None, None] * axis[:, None]).astype(np.float32))
 
-    def gripper_state(self) -> np.ndarray:
-        return self.state.copy()
+    def gripper_state(self, scene: int = 0) -> np.ndarray:
+        return self.state[scene].copy()
 
-    def finger_cylinders(self) -> tuple[np.ndarray, float, float]:
+    def finger_cylinders(self, scene: int = 0) -> tuple[np.ndarray, float, float]:
         """Centres (2, 3) of the two vertical finger cylinders (world frame), radius, length."""
         g = self.grip_cfg
-        centres = self.finger_pos.to_numpy().astype(np.float64) - self.offset
+        centres = self.finger_pos.to_numpy()[scene].astype(np.float64) - self.offset
         centres[:, 2] += g.finger_length / 2
         return centres.astype(np.float32), g.finger_radius, g.finger_length
 
-    def open_gap(self, action: GripAction) -> float:
+    def open_gap(self, action: GripAction, particles: np.ndarray | None = None) -> float:
         """Widest material along the grip axis, plus clearance: the fingers start outside it."""
         g = self.grip_cfg
-        p = self.particles().astype(np.float64)
+        p = (self.particles() if particles is None else particles).astype(np.float64)
         axis = np.array([math.cos(action.r), math.sin(action.r)])
         rel = p[:, :2] - (action.x, action.y)
         along, across = rel @ axis, np.abs(rel @ np.array([-axis[1], axis[0]]))
@@ -253,19 +277,32 @@ class PlasticineSim:
 
         The fingers start `open_gap` apart (outside the material), close to `closed_gap` in
         `close_steps` env steps and reopen in `open_steps`. on_step(step) runs after each step.
+        With several scenes, use `grip_all`.
         """
-        action = action if isinstance(action, GripAction) else GripAction.from_array(action)
-        action.validate(self.grip_cfg, where)
+        if self.scenes != 1:
+            raise ValueError(f"grip() moves one scene; this simulator has {self.scenes} scenes: use grip_all(actions)")
+        self.grip_all([action], on_step, where)
+
+    def grip_all(self, actions, on_step: Callable[[int], None] | None = None, where: str = "") -> None:
+        """One grip in every scene at once: actions is a sequence of B GripActions or a (B, 4) array.
+        All grips have the same number of env steps, so the scenes stay in lock step."""
+        if len(actions) != self.scenes:
+            raise ValueError(f"{where + ': ' if where else ''}grip_all got {len(actions)} actions for "
+                             f"{self.scenes} scenes: expected one per scene")
         g = self.grip_cfg
-        gap_open = self.open_gap(action)
-        gap_closed = min(g.closed_gap, gap_open)
-        pose = (action.x, action.y, action.z, action.r)
+        actions = [a if isinstance(a, GripAction) else GripAction.from_array(a) for a in actions]
+        for b, a in enumerate(actions):
+            a.validate(g, where if self.scenes == 1 else f"{where} scene {b}")
+        particles = self.all_particles()
+        gap_open = np.array([self.open_gap(a, particles[b]) for b, a in enumerate(actions)])
+        gap_closed = np.minimum(g.closed_gap, gap_open)
+        pose = np.array([(a.x, a.y, a.z, a.r) for a in actions])
         schedule = [(gap_open + (gap_closed - gap_open) * s / g.close_steps, (gap_closed - gap_open) / g.close_steps)
                     for s in range(g.close_steps)]
         schedule += [(gap_closed + (gap_open - gap_closed) * s / g.open_steps, (gap_open - gap_closed) / g.open_steps)
                      for s in range(g.open_steps)]
         for step, (gap, dgap) in enumerate(schedule):
-            self.set_fingers((*pose, gap), velocity_of_gap=dgap / self.cfg.step_dt)
+            self.set_fingers(np.column_stack([pose, gap]), velocity_of_gap=dgap / self.cfg.step_dt)
             self.env_step(where=f"{where} step {step}")
             if step == len(schedule) - 1:  # opened: lift away, so grip boundaries all look alike
                 self.park_fingers()
@@ -289,12 +326,14 @@ class PlasticineSim:
             self.g2p(s < self.cfg.substeps - 1)
 
     def sort_into_tiles(self) -> list[int]:
-        """Counting sort of the particles by (colour, tile); stable, so the order is deterministic."""
-        base = np.floor(self.x.to_numpy()[:, :2] * self.n - 0.5).astype(np.int64)
+        """Counting sort of the particles by (colour, scene, tile); stable, so the order is
+        deterministic and each scene's particles keep the order they have when simulated alone."""
+        base = np.floor(self.x.to_numpy()[..., :2].reshape(-1, 2) * self.n - 0.5).astype(np.int64)
         tx, ty = base[:, 0] // TILE, base[:, 1] // TILE
         colour = (tx % 2) * 2 + ty % 2
-        tiles = self.tiles_per_side**2
-        key = colour * tiles + tx * self.tiles_per_side + ty
+        scene = np.repeat(np.arange(self.scenes), self.n_particles)
+        tiles = self.scenes * self.tiles_per_side**2  # per colour, over all scenes
+        key = colour * tiles + (scene * self.tiles_per_side + tx) * self.tiles_per_side + ty
         self.order.from_numpy(np.argsort(key, kind="stable").astype(np.int32))
         counts = np.bincount(key, minlength=4 * tiles).reshape(4, tiles)
         starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).reshape(4, tiles)
@@ -309,49 +348,52 @@ class PlasticineSim:
         return used
 
     def active_box(self, where: str) -> tuple[np.ndarray, np.ndarray]:
-        """Grid cells that particles can reach this env step; also the NaN / escape check."""
+        """Grid cells that particles of any scene can reach this env step; also the NaN / escape check."""
         self.compute_bounds()
-        b = self.bounds.to_numpy()
         margin, n = 3, self.n
-        if b[6]:
-            raise SimulationError(f"{where}: NaN in particle state (the simulation diverged; lower sim.dt)")
-        if b[:3].min() < 2 or b[3:6].max() > n - 3:  # the 3x3x3 stencil must stay inside the grid
-            raise SimulationError(f"{where}: particles left the domain (cells {b[:3].tolist()}..{b[3:6].tolist()}, "
-                                  f"grid {n}^3)")
-        return np.maximum(b[:3] - margin, 0), np.minimum(b[3:6] + margin + 1, n)
+        for scene, b in enumerate(self.bounds.to_numpy()):
+            at = f"{where}{f' scene {scene}' if self.scenes > 1 else ''}"
+            if b[6]:
+                raise SimulationError(f"{at}: NaN in particle state (the simulation diverged; lower sim.dt)")
+            if b[:3].min() < 2 or b[3:6].max() > n - 3:  # the 3x3x3 stencil must stay inside the grid
+                raise SimulationError(f"{at}: particles left the domain (cells {b[:3].tolist()}..{b[3:6].tolist()}, "
+                                      f"grid {n}^3)")
+        b = self.bounds.to_numpy()
+        return np.maximum(b[:, :3].min(0) - margin, 0), np.minimum(b[:, 3:6].max(0) + margin + 1, n)
 
     @ti.kernel
     def compute_bounds(self):
-        for i in range(3):
-            self.bounds[i] = 1 << 30
-            self.bounds[3 + i] = -(1 << 30)
-        self.bounds[6] = 0
-        for p in self.x:
-            xp = self.x[p]
+        for s in range(self.scenes):
+            for i in range(3):
+                self.bounds[s, i] = 1 << 30
+                self.bounds[s, 3 + i] = -(1 << 30)
+            self.bounds[s, 6] = 0
+        for s, p in self.x:
+            xp = self.x[s, p]
             if not (xp.norm_sqr() >= 0):  # NaN fails every comparison
-                self.bounds[6] = 1
+                self.bounds[s, 6] = 1
             else:
                 cell = ti.cast(ti.math.clamp(xp * self.n, -1.0, self.n + 1.0), ti.i32)
                 for i in ti.static(range(3)):
-                    ti.atomic_min(self.bounds[i], cell[i])
-                    ti.atomic_max(self.bounds[3 + i], cell[i])
+                    ti.atomic_min(self.bounds[s, i], cell[i])
+                    ti.atomic_max(self.bounds[s, 3 + i], cell[i])
 
     # ---- MLS-MPM kernels -------------------------------------------------------------------------
     @ti.kernel
     def stress(self):
         """The first substep's stress of an env step; g2p computes the others."""
-        for p in self.x:
-            self.particle_stress(p)
+        for s, p in self.x:
+            self.particle_stress(s, p)
 
     @ti.func
-    def particle_stress(self, p):
+    def particle_stress(self, s, p):
         """A particle's deformation update and its affine momentum matrix (stress + APIC C):
         the expensive half of P2G, independent per particle, so it uses every thread."""
         dt, inv_dx, mu, lam = self.dt, 1.0 / self.dx, self.mu, self.lam
         stress_scale = -dt * 4 * inv_dx * inv_dx * self.inv_density  # p_vol / p_mass = 1 / density
-        F = (ti.Matrix.identity(ti.f32, 3) + dt * self.C[p]) @ self.F[p]
-        U, sig, V = warm_started_svd(F, self.V[p])
-        self.V[p] = V
+        F = (ti.Matrix.identity(ti.f32, 3) + dt * self.C[s, p]) @ self.F[s, p]
+        U, sig, V = warm_started_svd(F, self.V[s, p])
+        self.V[s, p] = V
         # von Mises on the Hencky strain: project the deviatoric log-strain onto the yield surface.
         eps = ti.log(ti.max(sig, 0.05))
         dev = eps - eps.sum() / 3
@@ -360,11 +402,11 @@ class PlasticineSim:
             eps -= excess / dev.norm() * dev
             sig = ti.exp(eps)
             F = U @ ti.Matrix([[sig[0], 0, 0], [0, sig[1], 0], [0, 0, sig[2]]]) @ V.transpose()
-        self.F[p] = F
+        self.F[s, p] = F
         J = sig[0] * sig[1] * sig[2]
         # Fixed corotated Kirchhoff stress 2 mu (F - R) F^T + lam J (J - 1) I, with R = U V^T.
         kirchhoff = 2 * mu * (F - U @ V.transpose()) @ F.transpose() + ti.Matrix.identity(ti.f32, 3) * lam * J * (J - 1)
-        self.affine[p] = stress_scale * kirchhoff + self.C[p]
+        self.affine[s, p] = stress_scale * kirchhoff + self.C[s, p]
 
     @ti.kernel
     def p2g(self, colour: ti.i32, n_tiles: ti.i32):
@@ -373,34 +415,37 @@ class PlasticineSim:
         Same-colour tiles are 4 cells apart, so their 3x3x3 stencils never share a node even
         if a particle drifts a cell from the tile it was sorted into. Each node thus sums its
         contributions in a fixed order (colour, then particle index): bit-identical for any
-        thread count, and no atomic read-modify-writes (those were half of p2g's time).
+        thread count, and no atomic read-modify-writes (those were half of p2g's time). A tile
+        belongs to one scene and writes only that scene's grid, so scenes never touch each
+        other's nodes and each node's order is the one of its scene simulated alone.
         """
         inv_dx = 1.0 / self.dx
         ti.loop_config(block_dim=1)  # a handful of heavy tiles: hand them out one at a time
         for t in range(n_tiles):
             start, count = self.tile_start[colour, t], self.tile_count[colour, t]
             for q in range(count):
-                p = self.order[start + q]
-                Xp = self.x[p] * inv_dx
+                sp = self.order[start + q]
+                s, p = sp // self.n_particles, sp % self.n_particles
+                Xp = self.x[s, p] * inv_dx
                 base = ti.cast(Xp - 0.5, ti.i32)
                 fx = Xp - base
                 w = [0.5 * (1.5 - fx) ** 2, 0.75 - (fx - 1) ** 2, 0.5 * (fx - 0.5) ** 2]
-                affine, vp = self.affine[p], self.v[p]
+                affine, vp = self.affine[s, p], self.v[s, p]
                 for i, j, k in ti.static(ti.ndrange(3, 3, 3)):
                     offset = ti.Vector([i, j, k])
                     weight = w[i][0] * w[j][1] * w[k][2]
                     node = base + offset
                     mv = weight * (vp + affine @ ((offset - fx) * self.dx))
-                    self.grid_mm[node] = self.grid_mm[node] + ti.Vector([mv[0], mv[1], mv[2], weight])
+                    self.grid_mm[s, node] = self.grid_mm[s, node] + ti.Vector([mv[0], mv[1], mv[2], weight])
 
     @ti.func
-    def finger_sdf(self, q, f):
+    def finger_sdf(self, q, s, f):
         """Signed distance and outward normal of finger f (a vertical capped cylinder).
 
         Inside the finger's height range the normal is always radial, even near the tip cap:
         the fingers sweep sideways, and a cap normal there would let material slide in.
         """
-        foot = self.finger_pos[f]
+        foot = self.finger_pos[s, f]
         rel_xy = ti.Vector([q[0] - foot[0], q[1] - foot[1]])
         rho = rel_xy.norm() + 1e-9
         d_rad = rho - self.finger_radius
@@ -429,18 +474,19 @@ class PlasticineSim:
     @ti.kernel
     def grid_update(self, x0: ti.i32, y0: ti.i32, z0: ti.i32, x1: ti.i32, y1: ti.i32, z1: ti.i32):
         floor_cell = self.cfg.boundary_cells
-        for I in ti.grouped(ti.ndrange((x0, x1), (y0, y1), (z0, z1))):
+        for s, i, j, k in ti.ndrange(self.scenes, (x0, x1), (y0, y1), (z0, z1)):
+            I = ti.Vector([i, j, k])
             v = ti.Vector.zero(ti.f32, 3)
-            mm = self.grid_mm[I]
-            self.grid_mm[I] = ti.Vector.zero(ti.f32, 4)  # zeroed for the next substep's p2g
+            mm = self.grid_mm[s, I]
+            self.grid_mm[s, I] = ti.Vector.zero(ti.f32, 4)  # zeroed for the next substep's p2g
             if mm[3] > 0:
                 v = ti.Vector([mm[0], mm[1], mm[2]]) / mm[3]
                 v[2] -= self.dt * self.gravity
                 q = I * self.dx
                 for f in ti.static(range(2)):
-                    sdf, n = self.finger_sdf(q, f)
+                    sdf, n = self.finger_sdf(q, s, f)
                     if sdf < 0.5 * self.dx:  # a half-cell contact band keeps particles off the surface
-                        v = self.finger_vel[f] + self.coulomb(v - self.finger_vel[f], n, self.finger_friction)
+                        v = self.finger_vel[s, f] + self.coulomb(v - self.finger_vel[s, f], n, self.finger_friction)
                 if I[2] <= floor_cell:  # the node on the floor plane too: else the floor grips particles with only 1/8 of their weight
                     if ti.static(self.floor_friction >= STICKY):
                         v = ti.Vector.zero(ti.f32, 3)
@@ -449,13 +495,13 @@ class PlasticineSim:
                 for d in ti.static(range(2)):  # side walls: free-slip
                     if (I[d] < floor_cell and v[d] < 0) or (I[d] > self.n - floor_cell and v[d] > 0):
                         v[d] = 0
-            self.grid_v[I] = v
+            self.grid_v[s, I] = v
 
     @ti.kernel
     def g2p(self, next_stress: ti.template()):
         inv_dx = 1.0 / self.dx
-        for p in self.x:
-            Xp = self.x[p] * inv_dx
+        for s, p in self.x:
+            Xp = self.x[s, p] * inv_dx
             base = ti.cast(Xp - 0.5, ti.i32)
             fx = Xp - base
             w = [0.5 * (1.5 - fx) ** 2, 0.75 - (fx - 1) ** 2, 0.5 * (fx - 0.5) ** 2]
@@ -463,20 +509,20 @@ class PlasticineSim:
             new_C = ti.Matrix.zero(ti.f32, 3, 3)
             for i, j, k in ti.static(ti.ndrange(3, 3, 3)):
                 offset = ti.Vector([i, j, k])
-                g_v = self.grid_v[base + offset]
+                g_v = self.grid_v[s, base + offset]
                 weight = w[i][0] * w[j][1] * w[k][2]
                 new_v += weight * g_v
                 new_C += 4 * inv_dx * weight * g_v.outer_product(offset - fx)
-            self.v[p], self.C[p] = new_v, new_C
-            self.x[p] += self.dt * new_v
+            self.v[s, p], self.C[s, p] = new_v, new_C
+            self.x[s, p] += self.dt * new_v
             if ti.static(next_stress):
-                self.particle_stress(p)
-            if p == 0:  # one iteration moves the fingers: a serial loop would be one more launch
+                self.particle_stress(s, p)
+            if p == 0:  # one iteration per scene moves its fingers: a serial loop would be one more launch
                 for f in ti.static(range(2)):
-                    self.finger_pos[f] += self.dt * self.finger_vel[f]
+                    self.finger_pos[s, f] += self.dt * self.finger_vel[s, f]
 
     # ---- images ------------------------------------------------------------------------------
-    def render(self) -> np.ndarray:
-        """Top-down orthographic RGB image, uint8 (S, S, 3), S = render.image_size (512)."""
-        feet = self.finger_pos.to_numpy().astype(np.float64) - self.offset
-        return self.renderer.render(self.x, self.offset, feet[:, :2])
+    def render(self, scene: int = 0) -> np.ndarray:
+        """Top-down orthographic RGB image of one scene, uint8 (S, S, 3), S = render.image_size (512)."""
+        feet = self.finger_pos.to_numpy()[scene].astype(np.float64) - self.offset
+        return self.renderer.render(self.x, scene, self.offset, feet[:, :2])

@@ -129,14 +129,50 @@ def test_action_outside_the_workspace_is_refused(sim):
 
 def test_nan_and_escaping_particles_raise_with_the_episode_and_grip(sim):
     sim.reset()
-    sim.x[0] = [float("nan")] * 3
+    sim.x[0, 0] = [float("nan")] * 3
     with pytest.raises(SimulationError, match="episode 7 grip 1.*NaN"):
         sim.grip([0.0, 0.0, 0.02, 0.0], where="episode 7 grip 1")
     sim.reset()
-    sim.x[5] = [0.999, 0.5, 0.5]
+    sim.x[0, 5] = [0.999, 0.5, 0.5]
     with pytest.raises(SimulationError, match="episode 2 grip 0.*left the domain"):
         sim.grip([0.0, 0.0, 0.02, 0.0], where="episode 2 grip 0")
     sim.reset()
+
+
+def test_each_scene_of_a_batch_is_bit_identical_to_simulating_it_alone():
+    cfg = small_sim(n_particles=1000, grid_size=32)
+    one, three = PlasticineSim(cfg, render=tiny_render()), PlasticineSim(cfg, render=tiny_render(), scenes=3)
+    actions = [GripAction(0.01, -0.005, 0.02, 0.4), GripAction(-0.02, 0.01, 0.03, -1.0), GripAction(0.0, 0.02, 0.01, 1.2)]
+    one.reset()
+    one.grip(actions[0])
+    start = one.snapshot()  # a deformed start: every scene continues from it
+    three.restore(start)
+    three.grip_all(actions)
+    ends = three.all_particles()
+    assert ends.shape == (3, cfg.n_particles, 3)
+    for b, action in enumerate(actions):
+        one.restore(start)
+        one.grip(action)
+        assert np.array_equal(one.particles(), ends[b]), f"scene {b}"
+        assert np.array_equal(one.render(), three.render(b)), f"scene {b}"
+        assert np.array_equal(one.gripper_state(), three.gripper_state(b))
+    assert not np.array_equal(ends[0], ends[1])  # the scenes really got different grips
+
+
+def test_batched_scenes_refuse_ambiguous_calls_and_name_the_failing_scene():
+    three = PlasticineSim(small_sim(n_particles=1000, grid_size=32), render=tiny_render(), scenes=3)
+    with pytest.raises(ValueError, match="3 scenes: use grip_all"):
+        three.grip([0.0, 0.0, 0.02, 0.0])
+    with pytest.raises(ValueError, match="grip_all got 2 actions for 3 scenes"):
+        three.grip_all([[0.0, 0.0, 0.02, 0.0]] * 2)
+    with pytest.raises(ActionOutOfRange, match="batch 4 scene 1: grip x=0.3"):
+        three.grip_all([[0.0, 0.0, 0.02, 0.0], [0.3, 0.0, 0.02, 0.0], [0.0, 0.0, 0.02, 0.0]], where="batch 4")
+    three.reset()
+    three.x[2, 7] = [float("nan")] * 3
+    with pytest.raises(SimulationError, match="batch 5 step 0 scene 2: NaN"):
+        three.grip_all([[0.0, 0.0, 0.02, 0.0]] * 3, where="batch 5")
+    with pytest.raises(ValueError, match="scenes=0"):
+        PlasticineSim(small_sim(), scenes=0)
 
 
 def test_bad_configurations_are_refused_with_the_limit():
