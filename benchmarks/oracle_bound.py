@@ -3,9 +3,10 @@
     python benchmarks/oracle_bound.py GOALS_DIR [GOALS_DIR ...] --num 5 --samples 16 --iterations 5 \
         --out outputs/oracle.json
 
-Per goal: the oracle's Chamfer distance (mean-L2, m), no-op's, the grips simulated and the wall
-time; written after every goal (a long run keeps what finished) and printed as a table. The goal
-sets carry their simulator settings, so no dataset or checkpoint is needed.
+Per goal: the oracle's Chamfer distance (mean-L2, m), no-op's, the grips simulated, the wall
+time, the budget and the machine (threads, scenes simulated at once); written after every goal
+(a long run keeps what finished) and printed as a table. The goal sets carry their simulator
+settings, so no dataset or checkpoint is needed.
 """
 
 from __future__ import annotations
@@ -16,10 +17,9 @@ import platform
 import time
 from pathlib import Path
 
-from deform_dataset.sim import PlasticineSim
 from eval.goals import GoalSet
 from eval.metrics import chamfer_both
-from eval.oracle import OracleArgs, oracle_plan
+from eval.oracle import OracleArgs, oracle_plan, oracle_sim
 from eval.settings import load_settings
 
 
@@ -32,19 +32,20 @@ def main() -> None:
     ap.add_argument("--iterations", type=int, default=5)
     ap.add_argument("--elites", type=int, default=4)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--scenes", type=int, default=16, help="candidates simulated at once")
     ap.add_argument("--out", default="outputs/oracle.json")
     a = ap.parse_args()
-    args = OracleArgs(enabled=True, samples=a.samples, iterations=a.iterations, elites=a.elites)
+    args = OracleArgs(enabled=True, samples=a.samples, iterations=a.iterations, elites=a.elites, scenes=a.scenes)
     out = Path(a.out)
     results = json.loads(out.read_text()) if out.is_file() else {}
-    results["machine"] = f"{platform.processor() or platform.machine()}, {a.threads} Taichi thread(s)"
+    machine = f"{platform.processor() or platform.machine()}, {a.threads} Taichi thread(s), {args.scenes} scenes"
     results["budget"] = {"samples": a.samples, "iterations": a.iterations, "elites": a.elites, "horizon": a.horizon}
     sim = None
     for folder in a.goals:
         gs = GoalSet.load(folder)
         if sim is None:
             st = load_settings(goal_set=gs, goals_where=folder, overrides={"sim": {"num_threads": a.threads}})
-            sim = PlasticineSim(st.sim, st.grip, st.render)
+            sim = oracle_sim(st.sim, st.grip, st.render, args)
         rows = results.setdefault(str(folder), {})
         for g in gs.goals[: a.num]:
             if str(g.index) in rows:
@@ -54,7 +55,8 @@ def main() -> None:
             noop = chamfer_both(sim.particles(), g.particles)["chamfer_l2"]
             t0 = time.perf_counter()
             res = oracle_plan(sim, start, g.particles, a.horizon, args)
-            rows[str(g.index)] = {"seed": g.seed, "grips": len(g.actions), "oracle_chamfer_l2": res["cost"],
+            rows[str(g.index)] = {"machine": machine, "budget": results["budget"], "seed": g.seed,
+                                  "grips": len(g.actions), "oracle_chamfer_l2": res["cost"],
                                   "noop_chamfer_l2": noop, "actions": res["actions"].tolist(),
                                   "cem_costs": res["cem_costs"].tolist(), "grips_simulated": res["grips_simulated"],
                                   "wall_s": time.perf_counter() - t0}

@@ -41,7 +41,7 @@ from eval import report
 from eval.cards import update_model_card
 from eval.executors import make_executor
 from eval.goals import GOAL_DEFAULTS, SUITE_NAMES, GoalSet, action_array, goal_suite, make_goal_set, plain_dict
-from eval.oracle import OracleArgs, oracle_plan
+from eval.oracle import OracleArgs, oracle_plan, oracle_sim
 from eval.metrics import SHAPE_METRICS
 from eval.rollout import GripExecutor, Rollout, score
 from eval.settings import GripOverrides, RenderOverrides, SimOverrides, SimSettings, given, load_settings
@@ -405,17 +405,20 @@ def oracle_method(args: OracleArgs) -> Method:
     """CEM on the true simulator from the untouched cube (eval/oracle.py): the upper bound."""
     def run(goal_set, executor, s: RunSettings) -> list[GoalRun]:
         runs = []
+        ex = executor.sim
+        search = oracle_sim(ex.cfg, ex.grip_cfg, ex.renderer.cfg, args)  # candidates in batches; plans run on `ex`
         for g in goal_set.goals:
             executor.start()
             t0 = time.perf_counter()
-            res = oracle_plan(executor.sim, executor.sim.snapshot(), g.particles, s.horizon, args)
+            res = oracle_plan(search, ex.snapshot(), g.particles, s.horizon, args)
             runs.append(GoalRun(executor.run(res["actions"], where=f"oracle, goal {g.index}"),
                                 time.perf_counter() - t0, plans=[(1, res["cem_costs"])]))
             s.progress()
         return runs
 
     return Method("oracle", run, {"kind": "oracle", "cem": {"samples": args.samples, "iterations": args.iterations,
-                                                            "elites": args.elites, "seed": args.seed}})
+                                                            "elites": args.elites, "seed": args.seed},
+                                             "scenes": min(args.scenes, args.samples)})
 
 
 def baselines(random_draws: int) -> list[Method]:

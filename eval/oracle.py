@@ -8,7 +8,9 @@ so the cost the oracle reports is the Chamfer distance its executed plan measure
 
 It searches the box of the training distribution (x, y over the workspace, z over
 `sample_z_range`, r over `r_range`), the box the world model's CEM searches through the
-dataset's action min/max. Cost: samples x iterations x horizon simulated grips per goal.
+dataset's action min/max. Cost: samples x iterations x horizon simulated grips per goal, run
+`scenes` candidates at a time in one batched simulator (`PlasticineSim(scenes=...)`: each scene's
+result is bit-identical to simulating it alone, so batching changes the time, not the plan).
 """
 
 from __future__ import annotations
@@ -30,9 +32,10 @@ class OracleArgs:
     iterations: int = 5
     elites: int = 4
     seed: int = 0
+    scenes: int = 16  # candidates simulated at once (a scene axis in the kernels); <= samples is used
 
     def validate(self) -> None:
-        for name in ("samples", "iterations", "elites"):
+        for name in ("samples", "iterations", "elites", "scenes"):
             if getattr(self, name) < 1:
                 raise ValueError(f"--oracle.{name}={getattr(self, name)}: expected >= 1")
         if self.elites > self.samples:
@@ -45,10 +48,18 @@ def search_box(grip_cfg) -> tuple[np.ndarray, np.ndarray]:
     return lo, hi
 
 
+def oracle_sim(sim_cfg, grip_cfg, render_cfg, args: OracleArgs):
+    """The batched simulator the oracle searches with: min(scenes, samples) scenes."""
+    from deform_dataset.sim import PlasticineSim
+
+    return PlasticineSim(sim_cfg, grip_cfg, render_cfg, scenes=min(args.scenes, args.samples))
+
+
 def oracle_plan(sim, start, goal_particles: np.ndarray, horizon: int, args: OracleArgs, progress=None) -> dict:
-    """CEM over `horizon` grips from the simulator snapshot `start` toward `goal_particles`.
-    Returns {"actions" (T, 4) float64, "cost" (chamfer_l2 of the executed best plan),
-    "cem_costs" (iterations,) best cost per iteration, "grips_simulated"}."""
+    """CEM over `horizon` grips from the simulator snapshot `start` toward `goal_particles`,
+    simulating `sim.scenes` candidates at a time. Returns {"actions" (T, 4) float64, "cost"
+    (chamfer_l2 of the executed best plan), "cem_costs" (iterations,) best cost per iteration,
+    "grips_simulated"}."""
     args.validate()
     lo, hi = search_box(sim.grip_cfg)
     simulated = 0
@@ -58,15 +69,20 @@ def oracle_plan(sim, start, goal_particles: np.ndarray, horizon: int, args: Orac
 
     def cost_fn(candidates: torch.Tensor) -> torch.Tensor:  # (1, S, T, 4) -> (1, S)
         nonlocal simulated
+        plans = [to_world(plan) for plan in candidates[0]]
         costs = []
-        for plan in candidates[0]:
+        for first in range(0, len(plans), sim.scenes):
+            chunk = plans[first:first + sim.scenes]
+            batch = chunk + chunk[-1:] * (sim.scenes - len(chunk))  # a short last chunk repeats its last plan
             sim.restore(start)
-            for a in to_world(plan):
-                sim.grip(clip_to_workspace(a, sim.grip_cfg), where="oracle candidate")
-            simulated += len(plan)
-            costs.append(chamfer_both(sim.particles(), goal_particles)["chamfer_l2"])
-        if progress is not None:
-            progress(len(costs))
+            for t in range(horizon):
+                sim.grip_all([clip_to_workspace(p[t], sim.grip_cfg) for p in batch],
+                             where=f"oracle candidates {first}-{first + len(chunk) - 1}, grip {t + 1}")
+            simulated += len(chunk) * horizon
+            ends = sim.all_particles()
+            costs += [chamfer_both(ends[b], goal_particles)["chamfer_l2"] for b in range(len(chunk))]
+            if progress is not None:
+                progress(len(chunk))
         return torch.tensor(costs, dtype=torch.float64)[None]
 
     gen = torch.Generator().manual_seed(args.seed)

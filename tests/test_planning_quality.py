@@ -108,11 +108,14 @@ def test_oracle_lands_far_closer_than_noop_and_reports_the_executed_cost():
     from deform_dataset.sim import PlasticineSim
     from eval.goals import goal_suite, make_goal_set
     from eval.metrics import chamfer_both
-    from eval.oracle import OracleArgs, oracle_plan
+    from eval.oracle import OracleArgs, oracle_plan, oracle_sim
     from eval.rollout import clip_to_workspace
 
     sim_cfg = SimConfig(n_particles=800, grid_size=32)  # one Taichi setting per process: the default
     sim = PlasticineSim(sim_cfg)
+    args = OracleArgs(samples=12, iterations=3, elites=3, scenes=5)  # batches of 5, 5 and 2 candidates
+    search = oracle_sim(sim_cfg, sim.grip_cfg, sim.renderer.cfg, args)
+    assert search.scenes == 5
     suite = goal_suite("in_horizon", horizon=1)
     goals = make_goal_set(sim, sim_cfg, sim.grip_cfg, sim.renderer.cfg, 1, suite.min_grips, suite.max_grips,
                           suite.seed_base)
@@ -120,13 +123,14 @@ def test_oracle_lands_far_closer_than_noop_and_reports_the_executed_cost():
     sim.reset()
     start = sim.snapshot()
     noop = chamfer_both(sim.particles(), goal)["chamfer_l2"]
-    out = oracle_plan(sim, start, goal, 1, OracleArgs(samples=12, iterations=3, elites=3))
+    out = oracle_plan(search, start, goal, 1, args)
     assert out["grips_simulated"] == 12 * 3
     assert out["cost"] < 0.7 * noop  # measured 0.58 x no-op (16 x 4: 0.56; 8 x 4: 0.76, too few samples)
-    sim.restore(start)
+    sim.restore(start)  # executed alone, in a one-scene simulator: exactly what the batch measured
     for a in out["actions"]:
         sim.grip(clip_to_workspace(a, sim.grip_cfg))
-    assert chamfer_both(sim.particles(), goal)["chamfer_l2"] == pytest.approx(out["cost"], rel=1e-6)
+    executed = chamfer_both(sim.particles(), goal)["chamfer_l2"]
+    assert np.float32(executed) == np.float32(out["cost"])  # the planner keeps costs in float32
     assert np.all(np.diff(out["cem_costs"]) <= 1e-12)  # the best cost never gets worse
 
 
