@@ -1,9 +1,11 @@
 """Simulator throughput on this machine. Prints, at the default configuration (10k particles,
 64^3 grid): us per particle per substep at 1 and 2 threads for deform-wm's simulator and the
 straightforward baseline (benchmarks/baseline_mpm.py) in the same run, seconds per grip,
-render ms per frame, and the wall time of the full default export (skip with --skip_export).
+render ms per frame, the scene axis (B independent scenes in one set of kernels, as the oracle
+runs its candidates) per scene-particle at 10k and 3k particles, and the wall time of the full
+default export (skip with --skip_export, --skip_scenes).
 
-    .venv/bin/python benchmarks/sim.py [--skip_export] [--repeats 3]
+    .venv/bin/python benchmarks/sim.py [--skip_export] [--skip_scenes] [--repeats 3]
 """
 
 import argparse
@@ -63,6 +65,31 @@ def measure(threads: int, which: str, steps: int) -> dict:
     return out
 
 
+def measure_scenes(threads: int, n: int, grid: int, scenes: int, steps: int) -> dict:
+    """us per scene-particle per substep, B scenes gripped at once (different random grips)."""
+    import numpy as np
+    import taichi as ti
+
+    from deform_dataset.config import SimConfig
+    from deform_dataset.sim import PlasticineSim, init_taichi
+
+    init_taichi("cpu", threads)
+    cfg = SimConfig(n_particles=n, grid_size=grid, num_threads=threads)
+    sim = PlasticineSim(cfg, scenes=scenes)
+    rng = np.random.default_rng(0)
+    g = sim.grip_cfg
+    actions = np.column_stack([rng.uniform(*g.x_range, scenes) * 0.5, rng.uniform(*g.y_range, scenes) * 0.5,
+                               rng.uniform(*g.sample_z_range, scenes), rng.uniform(*g.r_range, scenes)])
+    sim.grip_all(actions)  # compiles, and deforms the material so that the timing is of a real grip
+    ti.sync()
+    t = time.perf_counter()
+    for _ in range(steps):
+        sim.env_step()
+    ti.sync()
+    us = (time.perf_counter() - t) / (steps * cfg.substeps) / (n * scenes) * 1e6
+    return {"threads": threads, "n_particles": n, "grid": grid, "scenes": scenes, "us_per_scene_particle_substep": us}
+
+
 def run_child(threads: int, which: str, steps: int) -> dict:
     res = subprocess.run([sys.executable, __file__, "--child", which, str(threads), str(steps)], cwd=REPO,
                          capture_output=True, text=True, check=True)
@@ -72,13 +99,18 @@ def run_child(threads: int, which: str, steps: int) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--skip_export", action="store_true")
+    ap.add_argument("--skip_scenes", action="store_true")
     ap.add_argument("--steps", type=int, default=10, help="env steps (x20 substeps) per timing")
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--child", nargs=3)
     args = ap.parse_args()
     if args.child:
         which, threads, steps = args.child
-        print(json.dumps(measure(int(threads), which, int(steps))))
+        if which.startswith("scenes:"):  # scenes:N:GRID:B
+            n, grid, scenes = map(int, which.split(":")[1:])
+            print(json.dumps(measure_scenes(int(threads), n, grid, scenes, int(steps))))
+        else:
+            print(json.dumps(measure(int(threads), which, int(steps))))
         return
     print(f"machine: {os.cpu_count()} cores; default config: 10,000 particles, 64^3 grid, 20 substeps/step")
     rows = {}
@@ -99,6 +131,22 @@ def main() -> None:
     ours = rows[("deform_wm", 1)]
     print(f"\nseconds per simulated grip (40 env steps, 1 thread): {min(r['s_per_grip'] for r in ours):.2f}")
     print(f"render 512^2 + downsample to 224 (1 thread): {min(r['render_ms'] for r in ours):.1f} ms per frame")
+    if not args.skip_scenes:
+        scene_rows = {}
+        for rep in range(args.repeats):
+            for n, grid, many in ((10000, 64, 4), (3000, 48, 16)):
+                for threads in (1, 2):
+                    for scenes in (1, many):
+                        r = run_child(threads, f"scenes:{n}:{grid}:{scenes}", max(2, args.steps // 2))
+                        scene_rows.setdefault((n, grid, threads, scenes), []).append(r["us_per_scene_particle_substep"])
+        print(f"\n{'scene axis':<28}{'threads':>8}{'scenes':>8}{'us/scene-particle/substep (best)':>36}")
+        for (n, grid, threads, scenes), us in scene_rows.items():
+            print(f"{f'{n} particles, {grid}^3 grid':<28}{threads:>8}{scenes:>8}{min(us):>36.3f}")
+        for n, grid, many in ((10000, 64, 4), (3000, 48, 16)):
+            b = {k[2:]: min(v) for k, v in scene_rows.items() if k[:2] == (n, grid)}
+            print(f"{n} particles: {many} scenes vs 1, 1 thread {b[(1, 1)] / b[(1, many)]:.2f}x, "
+                  f"2 threads {b[(2, 1)] / b[(2, many)]:.2f}x; 2 threads vs 1 at {many} scenes "
+                  f"{b[(1, many)] / b[(2, many)]:.2f}x, at 1 scene {b[(1, 1)] / b[(2, 1)]:.2f}x")
     if not args.skip_export:
         out = Path(tempfile.mkdtemp()) / "bench_export"
         t = time.time()
