@@ -5,7 +5,9 @@ about as precise as the noise level where this curve crosses r.
 
     python benchmarks/precision_curve.py outputs/eval/goals_in_horizon --num 5 --levels 0 0.025 0.05 0.1 0.15 0.3
 
-Prints one row per level: mean CD (mean-L2, m), mean CD / mean no-op CD, over goals x draws.
+Prints one row per level: mean CD (mean-L2, m), mean CD / mean no-op CD, over goals x draws, and
+the spread over goals of each goal's mean ratio. Executions with the same number of grips run
+`--scenes` at a time in one batched simulator (bit-identical to one at a time).
 """
 
 from __future__ import annotations
@@ -29,28 +31,42 @@ def main() -> None:
     ap.add_argument("--draws", type=int, default=1)
     ap.add_argument("--levels", type=float, nargs="+", default=[0.0, 0.025, 0.05, 0.1, 0.15, 0.3])
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--scenes", type=int, default=16, help="executions simulated at once")
     a = ap.parse_args()
     gs = GoalSet.load(a.goals)
     st = load_settings(goal_set=gs, goals_where=a.goals, overrides={"sim": {"num_threads": a.threads}})
-    sim = PlasticineSim(st.sim, st.grip, st.render)
+    sim = PlasticineSim(st.sim, st.grip, st.render, scenes=min(a.scenes, a.num * a.draws))
     lo, hi = search_box(sim.grip_cfg)
     half = (hi - lo) / 2
     sim.reset()
     start = sim.snapshot()
     goals = gs.goals[: a.num]
-    noop = np.mean([chamfer_both(sim.particles(), g.particles)["chamfer_l2"] for g in goals])
+    noops = {g.index: chamfer_both(sim.particles(), g.particles)["chamfer_l2"] for g in goals}
+    noop = np.mean(list(noops.values()))
     print(f"{len(goals)} goals of {a.goals}, {a.draws} draw(s) per level; no-op mean CD {noop:.4f} m")
-    print("| noise (fraction of half-range) | mean CD (m) | / noop |\n|---|---|---|")
+    print("| noise (fraction of half-range) | mean CD (m) | / noop | per-goal / noop, std over goals |\n|---|---|---|---|")
     for level in a.levels:
-        cds = []
+        runs = []  # (goal, noisy grips); the same draws as one at a time with these seeds
         for g in goals:
             for d in range(a.draws):
                 rng = np.random.default_rng(1000 * g.seed + d)
+                runs.append((g, [clip_to_workspace(act + rng.normal(0, level, 4) * half, sim.grip_cfg)
+                                 for act in g.actions]))
+        cds = {}
+        for length in sorted({len(grips) for _, grips in runs}):  # a batch's scenes grip in lock step
+            same = [r for r in runs if len(r[1]) == length]
+            for first in range(0, len(same), sim.scenes):
+                chunk = same[first:first + sim.scenes]
+                batch = chunk + chunk[-1:] * (sim.scenes - len(chunk))
                 sim.restore(start)
-                for act in g.actions:
-                    sim.grip(clip_to_workspace(act + rng.normal(0, level, 4) * half, sim.grip_cfg))
-                cds.append(chamfer_both(sim.particles(), g.particles)["chamfer_l2"])
-        print(f"| {level:.3f} | {np.mean(cds):.4f} | {np.mean(cds) / noop:.3f} |", flush=True)
+                for t in range(length):
+                    sim.grip_all([grips[t] for _, grips in batch])
+                ends = sim.all_particles()
+                for b, (g, _) in enumerate(chunk):
+                    cds.setdefault(g.index, []).append(chamfer_both(ends[b], g.particles)["chamfer_l2"])
+        mean_cd = np.mean([cd for v in cds.values() for cd in v])
+        per_goal = [np.mean(v) / noops[k] for k, v in cds.items()]
+        print(f"| {level:.3f} | {mean_cd:.4f} | {mean_cd / noop:.3f} | {np.std(per_goal):.3f} |", flush=True)
 
 
 if __name__ == "__main__":
