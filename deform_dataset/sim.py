@@ -8,10 +8,11 @@ Internally the domain is [0, 1]^3 with z up; the world frame (what callers see) 
 origin on the floor under the cube's centre: world = sim - (0.5, 0.5, floor_height).
 
 `scenes=B` simulates B independent copies (episodes, or a planner's candidate grips) in one set
-of kernels: every field has a leading scene axis. A kernel launch costs about as much as the
-grid work of a 10k-particle scene, so B scenes cost far less than B times one, and there is
-always enough parallel work for every thread. Each scene's result is bit-identical to
-simulating it alone (the per-node sums keep their order; see `p2g`).
+of kernels: every field has a leading scene axis, so one launch carries B scenes' work and there
+are B times more tiles to share among threads. On this CPU that pays for small scenes (launch
+cost dominates at 3k particles) and for two threads; one scene cannot fill a GPU at all. Each
+scene's result is bit-identical to simulating it alone (the per-node sums keep their order;
+see `p2g`).
 """
 
 import math
@@ -351,15 +352,15 @@ class PlasticineSim:
         """Grid cells that particles of any scene can reach this env step; also the NaN / escape check."""
         self.compute_bounds()
         margin, n = 3, self.n
-        for scene, b in enumerate(self.bounds.to_numpy()):
+        bounds = self.bounds.to_numpy()
+        for scene, b in enumerate(bounds):
             at = f"{where}{f' scene {scene}' if self.scenes > 1 else ''}"
             if b[6]:
                 raise SimulationError(f"{at}: NaN in particle state (the simulation diverged; lower sim.dt)")
             if b[:3].min() < 2 or b[3:6].max() > n - 3:  # the 3x3x3 stencil must stay inside the grid
                 raise SimulationError(f"{at}: particles left the domain (cells {b[:3].tolist()}..{b[3:6].tolist()}, "
                                       f"grid {n}^3)")
-        b = self.bounds.to_numpy()
-        return np.maximum(b[:, :3].min(0) - margin, 0), np.minimum(b[:, 3:6].max(0) + margin + 1, n)
+        return np.maximum(bounds[:, :3].min(0) - margin, 0), np.minimum(bounds[:, 3:6].max(0) + margin + 1, n)
 
     @ti.kernel
     def compute_bounds(self):
