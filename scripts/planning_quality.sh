@@ -61,6 +61,16 @@ for name in base px196; do
   evaluate $name ${name}_c64x30 --plan.samples=64 --plan.iterations=30 --plan.elites=16 --plan.label=c64x30
 done
 evaluate base base_mean --plan.pick=mean --plan.label=mean
+# The physics oracle (16 x 5 on the first 5 goals of each suite; 16 x 20 on 2 in-horizon goals) and
+# the precision curve: ~4 min per goal at 16 x 5 and ~20 min at 16 x 20 here (2 threads, 16 scenes).
+G=$OUT/eval_baselines
+$BIN/python benchmarks/oracle_bound.py "$G/in_horizon/goals" "$G/ood/goals" --num 5 --iterations 5 --threads 2 \
+  --out "$OUT/oracle_16x5.json"
+$BIN/python benchmarks/oracle_bound.py "$G/in_horizon/goals" --num 2 --iterations 20 --threads 2 --out "$OUT/oracle_16x20.json"
+for suite in in_horizon ood; do
+  $BIN/python benchmarks/precision_curve.py "$G/$suite/goals" --num 15 --draws 2 --levels 0.025 0.05 0.1 0.15 0.3 \
+    --threads 2 | tee "$OUT/precision_$suite.md"
+done
 $BIN/python -m eval.quality "$OUT"/eval_baselines/*/results.json \
   "$OUT"/eval_{base,ms,ctl,dagger,last,px196,d210,base_c64x30,px196_c64x30,base_mean}/*/results.json \
-  | tee "$OUT/quality.md"
+  "$OUT/oracle_16x5.json" | tee "$OUT/quality.md"
