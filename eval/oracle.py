@@ -48,11 +48,20 @@ def search_box(grip_cfg) -> tuple[np.ndarray, np.ndarray]:
     return lo, hi
 
 
+_SEARCH_SIMS: dict[str, object] = {}
+
+
 def oracle_sim(sim_cfg, grip_cfg, render_cfg, args: OracleArgs):
-    """The batched simulator the oracle searches with: min(scenes, samples) scenes."""
+    """The batched simulator the oracle searches with: min(scenes, samples) scenes. One per
+    setting and process (both suites of a deform-eval share it: its kernels compile once);
+    oracle_plan restores its start state before every batch."""
     from deform_dataset.sim import PlasticineSim
 
-    return PlasticineSim(sim_cfg, grip_cfg, render_cfg, scenes=min(args.scenes, args.samples))
+    scenes = min(args.scenes, args.samples)
+    key = repr((sim_cfg, grip_cfg, render_cfg, scenes))
+    if key not in _SEARCH_SIMS:
+        _SEARCH_SIMS[key] = PlasticineSim(sim_cfg, grip_cfg, render_cfg, scenes=scenes)
+    return _SEARCH_SIMS[key]
 
 
 def oracle_plan(sim, start, goal_particles: np.ndarray, horizon: int, args: OracleArgs, progress=None) -> dict:

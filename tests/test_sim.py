@@ -139,9 +139,14 @@ def test_nan_and_escaping_particles_raise_with_the_episode_and_grip(sim):
     sim.reset()
 
 
-def test_each_scene_of_a_batch_is_bit_identical_to_simulating_it_alone():
-    cfg = small_sim(n_particles=1000, grid_size=32)
-    one, three = PlasticineSim(cfg, render=tiny_render()), PlasticineSim(cfg, render=tiny_render(), scenes=3)
+@pytest.fixture(scope="module")
+def one_and_three(sim):
+    """The module's one-scene simulator and a three-scene one of the same setting (compiled once)."""
+    return sim, PlasticineSim(sim.cfg, render=tiny_render(), scenes=3)
+
+
+def test_each_scene_of_a_batch_is_bit_identical_to_simulating_it_alone(one_and_three):
+    one, three = one_and_three
     actions = [GripAction(0.01, -0.005, 0.02, 0.4), GripAction(-0.02, 0.01, 0.03, -1.0), GripAction(0.0, 0.02, 0.01, 1.2)]
     one.reset()
     one.grip(actions[0])
@@ -149,7 +154,7 @@ def test_each_scene_of_a_batch_is_bit_identical_to_simulating_it_alone():
     three.restore(start)
     three.grip_all(actions)
     ends = three.all_particles()
-    assert ends.shape == (3, cfg.n_particles, 3)
+    assert ends.shape == (3, one.cfg.n_particles, 3)
     for b, action in enumerate(actions):
         one.restore(start)
         one.grip(action)
@@ -159,8 +164,8 @@ def test_each_scene_of_a_batch_is_bit_identical_to_simulating_it_alone():
     assert not np.array_equal(ends[0], ends[1])  # the scenes really got different grips
 
 
-def test_batched_scenes_refuse_ambiguous_calls_and_name_the_failing_scene():
-    three = PlasticineSim(small_sim(n_particles=1000, grid_size=32), render=tiny_render(), scenes=3)
+def test_batched_scenes_refuse_ambiguous_calls_and_name_the_failing_scene(one_and_three):
+    three = one_and_three[1]
     with pytest.raises(ValueError, match="3 scenes: use grip_all"):
         three.grip([0.0, 0.0, 0.02, 0.0])
     with pytest.raises(ValueError, match="grip_all got 2 actions for 3 scenes"):
