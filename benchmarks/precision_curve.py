@@ -19,7 +19,7 @@ import numpy as np
 from deform_dataset.sim import PlasticineSim
 from eval.goals import GoalSet
 from eval.metrics import chamfer_both
-from eval.oracle import search_box
+from eval.oracle import execute_batched, search_box
 from eval.rollout import clip_to_workspace
 from eval.settings import load_settings
 
@@ -55,15 +55,9 @@ def main() -> None:
         cds = {}
         for length in sorted({len(grips) for _, grips in runs}):  # a batch's scenes grip in lock step
             same = [r for r in runs if len(r[1]) == length]
-            for first in range(0, len(same), sim.scenes):
-                chunk = same[first:first + sim.scenes]
-                batch = chunk + chunk[-1:] * (sim.scenes - len(chunk))
-                sim.restore(start)
-                for t in range(length):
-                    sim.grip_all([grips[t] for _, grips in batch])
-                ends = sim.all_particles()
-                for b, (g, _) in enumerate(chunk):
-                    cds.setdefault(g.index, []).append(chamfer_both(ends[b], g.particles)["chamfer_l2"])
+            ends = execute_batched(sim, start, [grips for _, grips in same], f"noise {level}")
+            for (g, _), end in zip(same, ends, strict=True):
+                cds.setdefault(g.index, []).append(chamfer_both(end, g.particles)["chamfer_l2"])
         mean_cd = np.mean([cd for v in cds.values() for cd in v])
         per_goal = [np.mean(v) / noops[k] for k, v in cds.items()]
         print(f"| {level:.3f} | {mean_cd:.4f} | {mean_cd / noop:.3f} | {np.std(per_goal):.3f} |", flush=True)

@@ -64,6 +64,23 @@ def oracle_sim(sim_cfg, grip_cfg, render_cfg, args: OracleArgs):
     return _SEARCH_SIMS[key]
 
 
+def execute_batched(sim, start, plans, where: str = "", on_batch=None) -> list[np.ndarray]:
+    """End particles of each plan (equal-length sequences of in-workspace grips) executed from the
+    snapshot `start`, sim.scenes plans at a time; a short last batch repeats its last plan.
+    on_batch(n) runs after each batch of n plans."""
+    ends = []
+    for first in range(0, len(plans), sim.scenes):
+        chunk = plans[first:first + sim.scenes]
+        batch = chunk + chunk[-1:] * (sim.scenes - len(chunk))
+        sim.restore(start)
+        for t in range(len(chunk[0])):
+            sim.grip_all([plan[t] for plan in batch], where=f"{where} {first}-{first + len(chunk) - 1}, grip {t + 1}")
+        ends += list(sim.all_particles()[: len(chunk)])
+        if on_batch is not None:
+            on_batch(len(chunk))
+    return ends
+
+
 def oracle_plan(sim, start, goal_particles: np.ndarray, horizon: int, args: OracleArgs, progress=None) -> dict:
     """CEM over `horizon` grips from the simulator snapshot `start` toward `goal_particles`,
     simulating `sim.scenes` candidates at a time. Returns {"actions" (T, 4) float64, "cost"
@@ -78,21 +95,10 @@ def oracle_plan(sim, start, goal_particles: np.ndarray, horizon: int, args: Orac
 
     def cost_fn(candidates: torch.Tensor) -> torch.Tensor:  # (1, S, T, 4) -> (1, S)
         nonlocal simulated
-        plans = [to_world(plan) for plan in candidates[0]]
-        costs = []
-        for first in range(0, len(plans), sim.scenes):
-            chunk = plans[first:first + sim.scenes]
-            batch = chunk + chunk[-1:] * (sim.scenes - len(chunk))  # a short last chunk repeats its last plan
-            sim.restore(start)
-            for t in range(horizon):
-                sim.grip_all([clip_to_workspace(p[t], sim.grip_cfg) for p in batch],
-                             where=f"oracle candidates {first}-{first + len(chunk) - 1}, grip {t + 1}")
-            simulated += len(chunk) * horizon
-            ends = sim.all_particles()
-            costs += [chamfer_both(ends[b], goal_particles)["chamfer_l2"] for b in range(len(chunk))]
-            if progress is not None:
-                progress(len(chunk))
-        return torch.tensor(costs, dtype=torch.float64)[None]
+        plans = [[clip_to_workspace(a, sim.grip_cfg) for a in to_world(plan)] for plan in candidates[0]]
+        ends = execute_batched(sim, start, plans, "oracle candidates", progress)
+        simulated += len(plans) * horizon
+        return torch.tensor([chamfer_both(e, goal_particles)["chamfer_l2"] for e in ends], dtype=torch.float64)[None]
 
     gen = torch.Generator().manual_seed(args.seed)
     res = cem_plan(cost_fn, 1, horizon, 4, samples=args.samples, iterations=args.iterations, elites=args.elites,
