@@ -7,6 +7,11 @@ Per goal: the oracle's Chamfer distance (mean-L2, m), no-op's, the grips simulat
 time, the budget and the machine (threads, scenes simulated at once); written after every goal
 (a long run keeps what finished) and printed as a table. The goal sets carry their simulator
 settings, so no dataset or checkpoint is needed.
+
+With `--latent_cost CHECKPOINT` the search scores candidates by that world model's own planning
+cost (policy.latent_cost) of their true rendered images instead of the Chamfer distance: CEM with
+perfect dynamics and the model's cost. Set beside the Chamfer oracle and the model, it splits the
+model's gap into what the cost (the encoder and a top-down image) loses and what the dynamics loses.
 """
 
 from __future__ import annotations
@@ -19,7 +24,8 @@ from pathlib import Path
 
 from eval.goals import GoalSet
 from eval.metrics import chamfer_both
-from eval.oracle import OracleArgs, oracle_plan, oracle_sim
+from eval.oracle import OracleArgs, execute_batched, oracle_plan, oracle_sim
+from eval.rollout import clip_to_workspace
 from eval.settings import load_settings
 
 
@@ -33,13 +39,17 @@ def main() -> None:
     ap.add_argument("--elites", type=int, default=4)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--scenes", type=int, default=16, help="candidates simulated at once")
+    ap.add_argument("--latent_cost", metavar="CHECKPOINT", help="score by this policy's latent cost of the "
+                    "rendered candidates (a training run folder or its pretrained_model)")
     ap.add_argument("--out", default="outputs/oracle.json")
     a = ap.parse_args()
+    policy = latent_policy(a.latent_cost) if a.latent_cost else None
     args = OracleArgs(enabled=True, samples=a.samples, iterations=a.iterations, elites=a.elites, scenes=a.scenes)
     out = Path(a.out)
     results = json.loads(out.read_text()) if out.is_file() else {}
     machine = f"{platform.processor() or platform.machine()}, {a.threads} Taichi thread(s), {args.scenes} scenes"
     results["budget"] = {"samples": a.samples, "iterations": a.iterations, "elites": a.elites, "horizon": a.horizon}
+    results["cost"] = f"latent cost of {a.latent_cost}" if policy else "chamfer_l2"
     sim = None
     for folder in a.goals:
         gs = GoalSet.load(folder)
@@ -54,12 +64,18 @@ def main() -> None:
             start = sim.snapshot()
             noop = chamfer_both(sim.particles(), g.particles)["chamfer_l2"]
             t0 = time.perf_counter()
-            res = oracle_plan(sim, start, g.particles, a.horizon, args)
+            cost = None if policy is None else latent_batch_cost(policy, g.image_224, st.render.out_size)
+            res = oracle_plan(sim, start, g.particles, a.horizon, args, batch_cost=cost)
+            if policy is not None:  # the cost was the model's: measure the plan's Chamfer distance
+                plan = [clip_to_workspace(x, sim.grip_cfg) for x in res["actions"]]
+                res["latent_cost"], res["cost"] = res["cost"], chamfer_both(
+                    execute_batched(sim, start, [plan])[0], g.particles)["chamfer_l2"]
             rows[str(g.index)] = {"machine": machine, "budget": results["budget"], "seed": g.seed,
                                   "grips": len(g.actions), "oracle_chamfer_l2": res["cost"],
                                   "noop_chamfer_l2": noop, "actions": res["actions"].tolist(),
                                   "cem_costs": res["cem_costs"].tolist(), "grips_simulated": res["grips_simulated"],
-                                  "wall_s": time.perf_counter() - t0}
+                                  "wall_s": time.perf_counter() - t0} | (
+                                  {"latent_cost": res["latent_cost"]} if policy is not None else {})
             out.parent.mkdir(parents=True, exist_ok=True)
             out.write_text(json.dumps(results, indent=1))
             print(f"{folder} goal {g.index}: oracle {res['cost']:.4f} noop {noop:.4f} "
@@ -69,6 +85,28 @@ def main() -> None:
         o = sum(r["oracle_chamfer_l2"] for r in rows) / len(rows)
         n = sum(r["noop_chamfer_l2"] for r in rows) / len(rows)
         print(f"{folder}: {len(rows)} goals, oracle mean {o:.4f} m, noop {n:.4f} m, oracle / noop {o / n:.3f}")
+
+
+def latent_policy(path: str):
+    from eval.evaluate import resolve_checkpoint
+    from policies.deform_wm.modeling_deform_wm import DeformWMPolicy
+
+    return DeformWMPolicy.from_pretrained(str(resolve_checkpoint(path))).eval()
+
+
+def latent_batch_cost(policy, goal_image, out_size: int):
+    """batch_cost for oracle_plan: the policy's latent cost of each scene's rendered image."""
+    import numpy as np
+
+    from deform_dataset.render import downsample
+
+    z_goal = policy.encode(goal_image[None])
+
+    def cost(sim, n: int) -> list[float]:
+        images = np.stack([downsample(sim.render(k), out_size) for k in range(n)])
+        return policy.latent_cost(policy.encode(images), z_goal).tolist()
+
+    return cost
 
 
 if __name__ == "__main__":

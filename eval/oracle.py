@@ -81,11 +81,14 @@ def execute_batched(sim, start, plans, where: str = "", on_batch=None) -> list[n
     return ends
 
 
-def oracle_plan(sim, start, goal_particles: np.ndarray, horizon: int, args: OracleArgs, progress=None) -> dict:
+def oracle_plan(sim, start, goal_particles: np.ndarray, horizon: int, args: OracleArgs, progress=None,
+                batch_cost=None) -> dict:
     """CEM over `horizon` grips from the simulator snapshot `start` toward `goal_particles`,
     simulating `sim.scenes` candidates at a time. Returns {"actions" (T, 4) float64, "cost"
     (chamfer_l2 of the executed best plan), "cem_costs" (iterations,) best cost per iteration,
-    "grips_simulated"}."""
+    "grips_simulated"}. batch_cost(sim, n) -> n costs replaces the Chamfer distance: it scores the
+    first n scenes right after each batch (e.g. a world model's latent cost of their rendered
+    images: CEM with perfect dynamics and the model's cost); "cost" is then that cost."""
     args.validate()
     lo, hi = search_box(sim.grip_cfg)
     simulated = 0
@@ -96,9 +99,19 @@ def oracle_plan(sim, start, goal_particles: np.ndarray, horizon: int, args: Orac
     def cost_fn(candidates: torch.Tensor) -> torch.Tensor:  # (1, S, T, 4) -> (1, S)
         nonlocal simulated
         plans = [[clip_to_workspace(a, sim.grip_cfg) for a in to_world(plan)] for plan in candidates[0]]
-        ends = execute_batched(sim, start, plans, "oracle candidates", progress)
+        scored = []
+
+        def on_batch(n: int) -> None:
+            if batch_cost is not None:
+                scored.extend(batch_cost(sim, n))
+            if progress is not None:
+                progress(n)
+
+        ends = execute_batched(sim, start, plans, "oracle candidates", on_batch)
         simulated += len(plans) * horizon
-        return torch.tensor([chamfer_both(e, goal_particles)["chamfer_l2"] for e in ends], dtype=torch.float64)[None]
+        if batch_cost is None:
+            scored = [chamfer_both(e, goal_particles)["chamfer_l2"] for e in ends]
+        return torch.tensor(scored, dtype=torch.float64)[None]
 
     gen = torch.Generator().manual_seed(args.seed)
     res = cem_plan(cost_fn, 1, horizon, 4, samples=args.samples, iterations=args.iterations, elites=args.elites,

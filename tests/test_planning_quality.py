@@ -133,6 +133,17 @@ def test_oracle_lands_far_closer_than_noop_and_reports_the_executed_cost():
     assert np.float32(executed) == np.float32(out["cost"])  # the planner keeps costs in float32
     assert np.all(np.diff(out["cem_costs"]) <= 1e-12)  # the best cost never gets worse
 
+    batches = []  # a batch_cost (benchmarks/oracle_bound.py --latent_cost) scores each batch's scenes in place
+
+    def chamfer_in_place(s, n):
+        batches.append(n)
+        return [chamfer_both(s.particles(k), goal)["chamfer_l2"] for k in range(n)]
+
+    again = oracle_plan(search, start, goal, 1, args, batch_cost=chamfer_in_place)
+    assert batches == [5, 5, 2] * 3
+    np.testing.assert_array_equal(again["actions"], out["actions"])
+    assert again["cost"] == out["cost"]
+
 
 def test_collect_appends_executed_plans_as_lerobot_episodes_training_reads(tiny_real_export, tmp_path):
     import json
