@@ -41,15 +41,19 @@ def main() -> None:
     ap.add_argument("--scenes", type=int, default=16, help="candidates simulated at once")
     ap.add_argument("--latent_cost", metavar="CHECKPOINT", help="score by this policy's latent cost of the "
                     "rendered candidates (a training run folder or its pretrained_model)")
+    ap.add_argument("--image_cost", action="store_true", help="score by the image MSE of the rendered "
+                    "candidates to the goal image (224 px, the metric's): what the top-down image alone can tell")
     ap.add_argument("--out", default="outputs/oracle.json")
     a = ap.parse_args()
+    if a.image_cost and a.latent_cost:
+        ap.error("--image_cost and --latent_cost: choose one cost")
     policy = latent_policy(a.latent_cost) if a.latent_cost else None
     args = OracleArgs(enabled=True, samples=a.samples, iterations=a.iterations, elites=a.elites, scenes=a.scenes)
     out = Path(a.out)
     results = json.loads(out.read_text()) if out.is_file() else {}
     machine = f"{platform.processor() or platform.machine()}, {a.threads} Taichi thread(s), {args.scenes} scenes"
     results["budget"] = {"samples": a.samples, "iterations": a.iterations, "elites": a.elites, "horizon": a.horizon}
-    results["cost"] = f"latent cost of {a.latent_cost}" if policy else "chamfer_l2"
+    results["cost"] = f"latent cost of {a.latent_cost}" if policy else "image_mse" if a.image_cost else "chamfer_l2"
     sim = None
     for folder in a.goals:
         gs = GoalSet.load(folder)
@@ -64,18 +68,19 @@ def main() -> None:
             start = sim.snapshot()
             noop = chamfer_both(sim.particles(), g.particles)["chamfer_l2"]
             t0 = time.perf_counter()
-            cost = None if policy is None else latent_batch_cost(policy, g.image_224, st.render.out_size)
+            cost = (latent_batch_cost(policy, g.image_224, st.render.out_size) if policy is not None else
+                    image_batch_cost(g.image_224) if a.image_cost else None)
             res = oracle_plan(sim, start, g.particles, a.horizon, args, batch_cost=cost)
-            if policy is not None:  # the cost was the model's: measure the plan's Chamfer distance
+            if cost is not None:  # scored by another cost: measure the plan's Chamfer distance
                 plan = [clip_to_workspace(x, sim.grip_cfg) for x in res["actions"]]
-                res["latent_cost"], res["cost"] = res["cost"], chamfer_both(
+                res["search_cost"], res["cost"] = res["cost"], chamfer_both(
                     execute_batched(sim, start, [plan])[0], g.particles)["chamfer_l2"]
             rows[str(g.index)] = {"machine": machine, "budget": results["budget"], "seed": g.seed,
                                   "grips": len(g.actions), "oracle_chamfer_l2": res["cost"],
                                   "noop_chamfer_l2": noop, "actions": res["actions"].tolist(),
                                   "cem_costs": res["cem_costs"].tolist(), "grips_simulated": res["grips_simulated"],
                                   "wall_s": time.perf_counter() - t0} | (
-                                  {"latent_cost": res["latent_cost"]} if policy is not None else {})
+                                  {"search_cost": res["search_cost"]} if cost is not None else {})
             out.parent.mkdir(parents=True, exist_ok=True)
             out.write_text(json.dumps(results, indent=1))
             print(f"{folder} goal {g.index}: oracle {res['cost']:.4f} noop {noop:.4f} "
@@ -92,6 +97,17 @@ def latent_policy(path: str):
     from policies.deform_wm.modeling_deform_wm import DeformWMPolicy
 
     return DeformWMPolicy.from_pretrained(str(resolve_checkpoint(path))).eval()
+
+
+def image_batch_cost(goal_image):
+    """batch_cost for oracle_plan: image MSE of each scene's rendered image to the goal image."""
+    from deform_dataset.render import downsample
+    from eval.metrics import image_mse
+
+    def cost(sim, n: int) -> list[float]:
+        return [image_mse(downsample(sim.render(k), goal_image.shape[0]), goal_image) for k in range(n)]
+
+    return cost
 
 
 def latent_batch_cost(policy, goal_image, out_size: int):
