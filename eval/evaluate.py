@@ -25,6 +25,7 @@ planner through ``select_action``, which from a fresh episode gives the same pla
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import re
@@ -93,6 +94,9 @@ class PlanArgs:
     cost_pool: int | None = None  # policy.cem_cost_pool override (patch window averaged before the cost)
     disagreement_weight: float | None = None  # policy.cem_disagreement_weight override (ensembles)
     pick: str | None = None  # policy.cem_pick override: "best" (lowest-cost sample) | "mean" (final elite mean)
+    # policy.cem_prior override: CEM first scores the training episodes' grip sequences. A checkpoint
+    # trained without it reads them from the dataset its train_config.json names.
+    prior: bool | None = None
     # A name for these planner overrides, added to every policy's method name (deform_wm[learned]+LABEL@run),
     # so runs of the same checkpoints with other planner settings stay apart in results and eval.quality.
     label: str = ""
@@ -217,9 +221,31 @@ def load_policy(ckpt: Path, args: EvalConfig):
     if p.disagreement_weight is not None:
         c.cem_disagreement_weight = p.disagreement_weight
     c.cem_pick = c.cem_pick if p.pick is None else p.pick
+    if p.prior is not None:
+        c.cem_prior = p.prior
+    if c.cem_prior and c.cem_prior_actions is None:
+        c.cem_prior_actions = training_grip_windows(ckpt, c.horizon)
     c.seed = p.seed
     torch.manual_seed(p.seed)
     return policy
+
+
+def training_grip_windows(ckpt: Path, horizon: int) -> list:
+    """The grip sequences of the episodes a checkpoint was trained on (its train_config.json)."""
+    from policies.deform_wm.action_prior import grip_windows
+
+    path = ckpt / "train_config.json"
+    try:
+        dataset = json.loads(path.read_text())["dataset"]
+        root, episodes = dataset["root"], dataset.get("episodes")
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise ValueError(f"--plan.prior=true: {path} does not name the training dataset ({e!r}), and the checkpoint "
+                         f"stores no policy.cem_prior_actions: retrain with --policy.cem_prior=true") from None
+    if root is None or not Path(root).is_dir():
+        raise FileNotFoundError(f"--plan.prior=true: the training dataset {root!r} named by {path} is not there "
+                                f"(run deform-eval from the folder it was trained in, or retrain with "
+                                f"--policy.cem_prior=true so the checkpoint keeps the sequences)")
+    return grip_windows(root, episodes, horizon)
 
 
 def policy_image_size(policy, ckpt: Path) -> int:
@@ -333,7 +359,8 @@ def policy_method(name: str, ckpt: Path, policy, horizon: int) -> Method:
     c = policy.config
     return Method(name, run, {"kind": "policy", "checkpoint": str(ckpt), "encoder": c.encoder,
                               "cem": {"samples": c.cem_samples, "iterations": c.cem_iterations,
-                                      "elites": c.cem_elites, "cost_pool": c.cem_cost_pool, "horizon": horizon}})
+                                      "elites": c.cem_elites, "cost_pool": c.cem_cost_pool, "horizon": horizon,
+                                      "prior": len(c.cem_prior_actions) if c.cem_prior else 0}})
 
 
 def plan_open_loop(policy, name, goal_set, executor, s: RunSettings) -> list[GoalRun]:

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from tests.wm_fixtures import tiny_config
+from tests.wm_fixtures import tiny_config, tiny_grip_dataset  # noqa: F401
 
 from policies.deform_wm.modeling_deform_wm import DeformWMPolicy
 from policies.deform_wm.planner import cem_plan
@@ -75,6 +75,56 @@ def test_pick_mean_returns_the_final_mean_with_its_own_cost():
     torch.testing.assert_close(mean.best_cost, cost(mean.best_actions[:, None])[:, 0])
     with pytest.raises(ValueError, match="pick='last'"):
         cem_plan(cost, 1, 3, 4, pick="last")
+
+
+def test_prior_proposals_are_scored_first_and_start_the_gaussian():
+    target = torch.tensor([[[0.9, -0.9], [0.2, 0.4]]])  # (B=1, T=2, A=2), far from CEM's centre start
+    calls = []
+
+    def cost(actions):
+        calls.append(actions)
+        return (actions - target[:, None]).pow(2).sum(dim=(2, 3))
+
+    near = target + 0.01 * torch.tensor([[[1.0, -1.0], [1.0, 1.0]]])
+    prior = torch.cat([torch.zeros(1, 5, 2, 2), near[:, None], (near + 0.02)[:, None]], dim=1)  # (1, 7, 2, 2)
+    res = cem_plan(cost, 1, 2, 2, samples=4, iterations=1, elites=2, min_std=0.0, prior=prior,
+                   generator=torch.Generator().manual_seed(0))
+    assert [c.shape[1] for c in calls] == [7, 4]  # one extra call for the 7 proposals, then the iterations
+    assert res.best_cost.item() <= cost(near[:, None]).item() + 1e-9  # the best proposal is kept
+    # the first iteration's Gaussian sits at the 2 elite proposals: its mean (sample 0) is between them
+    torch.testing.assert_close(calls[1][0, 0], near[0] + 0.01)
+    with pytest.raises(ValueError, match="prior of shape"):
+        cem_plan(cost, 1, 2, 2, samples=4, iterations=1, elites=2, prior=prior[:, :1])
+
+
+def test_prior_windows_come_from_the_train_split_and_travel_in_the_checkpoint(tiny_grip_dataset, tmp_path):
+    import pandas as pd
+    from lerobot.datasets import LeRobotDatasetMetadata
+
+    from policies.deform_wm.action_prior import grip_windows
+
+    root, repo_id = tiny_grip_dataset  # 4 episodes of 2 grips, train 0:3
+    df = pd.concat(pd.read_parquet(f) for f in sorted((root / "data").glob("*/*.parquet")))
+    grips = {e: np.stack(g.sort_values("frame_index")["action"].to_numpy())[:-1] for e, g in df.groupby("episode_index")}
+    np.testing.assert_allclose(grip_windows(root, None, 2), [grips[e] for e in range(3)])  # 1 window per episode
+    np.testing.assert_allclose(grip_windows(root, [3], 1), grips[3][:, None])  # 2 one-grip windows
+    with pytest.raises(ValueError, match="no episode has 3 grips"):
+        grip_windows(root, None, 3)
+
+    meta = LeRobotDatasetMetadata(repo_id, root=root)
+    built = DeformWMPolicy(tiny_config(cem_prior=True), dataset_meta=meta)
+    np.testing.assert_allclose(built.config.cem_prior_actions, grip_windows(root, None, 2))
+    built.save_pretrained(tmp_path)
+    loaded = DeformWMPolicy.from_pretrained(tmp_path).eval()
+    assert loaded.config.cem_prior and loaded.config.cem_prior_actions == built.config.cem_prior_actions
+    img = np.random.default_rng(0).integers(0, 255, size=(2, 224, 224, 3), dtype=np.uint8)
+    for horizon in (2, 1):  # MPC's later replans propose the windows' last grips
+        actions, _ = loaded.plan(img, img[::-1], horizon=horizon)
+        assert actions.shape == (2, horizon, 4)
+    with pytest.raises(ValueError, match="holds 2-grip sequences"):
+        loaded.plan(img, img, horizon=3)
+    with pytest.raises(ValueError, match="cem_prior_actions is empty"):
+        DeformWMPolicy(tiny_config(cem_prior=True)).plan(img, img)
 
 
 @pytest.fixture(scope="module")

@@ -4,7 +4,7 @@ hand-computed case, and the ensemble's disagreement cost."""
 import pytest
 import torch
 
-from tests.wm_fixtures import tiny_config, tiny_real_export  # noqa: F401  (fixture)
+from tests.wm_fixtures import tiny_config, tiny_grip_dataset, tiny_real_export  # noqa: F401  (fixtures)
 
 from policies.deform_wm.modeling_deform_wm import DeformWMPolicy
 
@@ -228,3 +228,23 @@ def test_deform_eval_both_suites_with_oracle_writes_paired_quality(tmp_path):
                      "--sim.grid_size=32"])
     assert again["in_horizon"]["goal_set"]["seeds"] == ih["goal_set"]["seeds"]
     assert again["in_horizon"]["methods"]["noop"]["mean"] == ih["methods"]["noop"]["mean"]
+
+
+def test_plan_prior_for_a_checkpoint_reads_the_dataset_its_train_config_names(tiny_grip_dataset, tmp_path):
+    import json
+
+    import numpy as np
+
+    from eval.evaluate import training_grip_windows
+    from policies.deform_wm.action_prior import grip_windows
+
+    root, _ = tiny_grip_dataset
+    ckpt = tmp_path / "pretrained_model"
+    ckpt.mkdir()
+    with pytest.raises(ValueError, match="train_config.json does not name the training dataset"):
+        training_grip_windows(ckpt, 2)
+    (ckpt / "train_config.json").write_text(json.dumps({"dataset": {"root": str(tmp_path / "moved"), "episodes": [0]}}))
+    with pytest.raises(FileNotFoundError, match="moved"):
+        training_grip_windows(ckpt, 2)
+    (ckpt / "train_config.json").write_text(json.dumps({"dataset": {"root": str(root), "episodes": [0, 2]}}))
+    np.testing.assert_allclose(training_grip_windows(ckpt, 2), np.asarray(grip_windows(root, None, 2))[[0, 2]])

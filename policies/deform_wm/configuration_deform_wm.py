@@ -18,6 +18,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+import numpy as np
+
 from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamWConfig
 from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
@@ -120,6 +122,12 @@ class DeformWMConfig(PreTrainedConfig):
     # 2 x 2 patches keeps the silhouette (benchmarks/latent_cost_alignment.py measures this).
     cem_cost_pool: int = 2
     cem_disagreement_weight: float = 0.0  # ensemble_size > 1 only
+    # CEM first scores the training episodes' own horizon-grip sequences (and the warm start) and
+    # starts its Gaussian at their elites (action_prior.py): the model is most right on those grips.
+    # cem_prior_actions (P, horizon, A) in dataset units is read from the dataset's train split when
+    # the policy is built for training with cem_prior=true, and kept here so a checkpoint needs no dataset.
+    cem_prior: bool = False
+    cem_prior_actions: list[list[list[float]]] | None = None
     plan_bf16: bool = True  # bf16 autocast for planning, rollouts and the frozen encoder
     # Rollouts keep each frame's keys and values and compute only the new frame per step (the same
     # predictions, ~2x fewer FLOPs at T = 3); needs temporal_anchor="first" and a rollout that fits
@@ -179,6 +187,11 @@ class DeformWMConfig(PreTrainedConfig):
                              f"{self.cem_disagreement_weight}: expected >= 0")
         if len(self.action_low) != len(self.action_high):
             raise ValueError("policy.action_low and policy.action_high differ in length")
+        if self.cem_prior_actions is not None:
+            shape = np.asarray(self.cem_prior_actions, dtype=np.float64).shape
+            if len(shape) != 3 or shape[1] != self.horizon or shape[2] != len(self.action_low) or shape[0] < self.cem_elites:
+                raise ValueError(f"policy.cem_prior_actions of shape {shape}: expected (>= cem_elites={self.cem_elites}, "
+                                 f"horizon={self.horizon}, {len(self.action_low)})")
         if self.camera_view_size is not None and not self.camera_view_size > 0:
             raise ValueError(f"policy.camera_view_size={self.camera_view_size}: expected > 0 m")
 

@@ -50,6 +50,7 @@ from lerobot.utils.constants import ACTION
 from .configuration_deform_wm import DeformWMConfig
 from .dynamics import LatentDynamics
 from .encoders import build_encoder, load_dinov2_weights
+from .action_prior import grip_windows
 from .planner import cem_plan
 from .simulator_meta import (CHECKPOINT_SIM_FILE, DATASET_SIM_FILE, cell_centres_world, check_camera,
                              read_simulator_meta, write_simulator_meta)
@@ -88,6 +89,8 @@ class DeformWMPolicy(PreTrainedPolicy):
         self.config = config
         # The training data's simulator settings; saved beside the weights (deform_sim.json).
         self.simulator_meta = self._adopt_dataset_geometry(config, dataset_meta) if dataset_meta is not None else None
+        if config.cem_prior and config.cem_prior_actions is None and getattr(dataset_meta, "root", None) is not None:
+            config.cem_prior_actions = grip_windows(dataset_meta.root, None, config.horizon)
         if config.gripper_frame_actions and config.camera_view_size is None:
             raise ValueError("policy.camera_view_size is not set: build the policy from a deform-export dataset "
                              f"(its {DATASET_SIM_FILE} has the camera geometry) or pass --policy.camera_view_size=M")
@@ -428,8 +431,23 @@ class DeformWMPolicy(PreTrainedPolicy):
         res = cem_plan(cost_fn, b, horizon, len(cfg.action_low), samples=cfg.cem_samples,
                        iterations=cfg.cem_iterations, elites=cfg.cem_elites, init_mean=init_mean,
                        init_std=cfg.cem_init_std, min_std=cfg.cem_min_std, momentum=cfg.cem_momentum,
-                       pick=cfg.cem_pick, device=self.device, generator=gen)
+                       pick=cfg.cem_pick, device=self.device, generator=gen,
+                       prior=self._prior_proposals(b, horizon, init_mean) if cfg.cem_prior else None)
         return res.best_actions, {"cem_costs": res.iteration_costs, "final_cost": res.best_cost, "mean": res.mean}
+
+    def _prior_proposals(self, b: int, horizon: int, init_mean: Tensor | None) -> Tensor:
+        """(B, P [+1], horizon, A) normalised: the stored training windows (their last `horizon`
+        grips when fewer are planned, e.g. MPC's later replans), then the warm start if any."""
+        windows = self.config.cem_prior_actions
+        if windows is None:
+            raise ValueError("policy.cem_prior=true but policy.cem_prior_actions is empty: build the policy from a "
+                             "deform-export dataset (its train split's grips are read) or pass the sequences")
+        prior = torch.as_tensor(windows, dtype=torch.float32, device=self.device)
+        if horizon > prior.shape[1]:
+            raise ValueError(f"planning {horizon} grips, but policy.cem_prior_actions holds {prior.shape[1]}-grip "
+                             f"sequences: plan at most {prior.shape[1]} grips or set policy.cem_prior=false")
+        prior = self.normalize_actions(prior[:, prior.shape[1] - horizon:]).expand(b, -1, -1, -1)
+        return prior if init_mean is None else torch.cat([prior, init_mean[:, None].to(prior)], dim=1)
 
     @torch.no_grad()
     def plan(self, current_images, goal_images, horizon: int | None = None) -> tuple[np.ndarray, dict]:

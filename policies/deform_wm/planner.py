@@ -34,8 +34,10 @@ class CEMResult:
 def cem_plan(cost_fn, n_problems: int, horizon: int, action_dim: int, *, samples: int = 16,
              iterations: int = 20, elites: int = 4, init_mean: torch.Tensor | None = None,
              init_std: float = 1.0, min_std: float = 0.05, momentum: float = 0.0, pick: str = "best",
-             device: torch.device | str = "cpu", generator: torch.Generator | None = None) -> CEMResult:
-    """cost_fn: (B, S, T, A) normalised actions in [-1, 1] -> (B, S) costs (lower is better)."""
+             device: torch.device | str = "cpu", generator: torch.Generator | None = None,
+             prior: torch.Tensor | None = None) -> CEMResult:
+    """cost_fn: (B, S, T, A) normalised actions in [-1, 1] -> (B, S) costs (lower is better).
+    prior: (B, P, T, A) normalised proposals scored before the first iteration (P >= elites)."""
     if pick not in CEM_PICKS:
         raise ValueError(f"pick={pick!r}: expected one of {CEM_PICKS}")
     shape = (n_problems, horizon, action_dim)
@@ -44,6 +46,16 @@ def cem_plan(cost_fn, n_problems: int, horizon: int, action_dim: int, *, samples
     best_actions, best_cost = mean.clamp(-1, 1).clone(), torch.full((n_problems,), float("inf"), device=device)
     history = []
     rows = torch.arange(n_problems, device=device)
+    if prior is not None:
+        if prior.shape[0] != n_problems or prior.shape[2:] != shape[1:] or prior.shape[1] < elites:
+            raise ValueError(f"cem_plan: prior of shape {tuple(prior.shape)}: expected ({n_problems}, >= {elites}, "
+                             f"{horizon}, {action_dim})")
+        proposals = prior.to(device).clamp(-1.0, 1.0)
+        elite_cost, elite_idx = cost_fn(proposals).float().topk(elites, dim=1, largest=False)
+        elite = proposals[rows[:, None], elite_idx]
+        best_cost, best_actions = elite_cost[:, 0].clone(), elite[:, 0].clone()
+        mean = elite.mean(dim=1)
+        std = (elite.std(dim=1, unbiased=False) if elites > 1 else std).clamp_min(min_std)
     for _ in range(iterations):
         noise = torch.randn((n_problems, samples, *shape[1:]), device=device, generator=generator)
         noise[:, 0] = 0.0  # sample 0 = the mean

@@ -33,6 +33,7 @@ from tqdm import tqdm
 from lerobot.configs import parser
 from lerobot.configs.train import TrainPipelineConfig
 
+from .action_prior import split_episodes
 from .configuration_deform_wm import DeformWMConfig
 
 CARD_TEMPLATE = Path(__file__).resolve().parents[2] / "cards" / "model_card.md"
@@ -59,21 +60,6 @@ class DeformTrainConfig(TrainPipelineConfig):
         """The same settings as the plain TrainPipelineConfig lerobot-train runs on (and saves)."""
         return TrainPipelineConfig(**{f.name: getattr(self, f.name)
                                       for f in dataclasses.fields(TrainPipelineConfig) if f.init})
-
-
-def split_episodes(root: Path, split: str) -> list[int]:
-    """Episode indices of meta/info.json's ``splits[split]`` ("a:b" ranges, comma-separated)."""
-    info_path = Path(root) / "meta" / "info.json"
-    if not info_path.is_file():
-        raise FileNotFoundError(f"{info_path} not found (--dataset.root={root})")
-    splits = json.loads(info_path.read_text()).get("splits") or {}
-    if split not in splits:
-        raise ValueError(f"{info_path}: no {split!r} split in 'splits'={splits}")
-    episodes = []
-    for part in str(splits[split]).split(","):
-        a, b = part.split(":")
-        episodes.extend(range(int(a), int(b)))
-    return episodes
 
 
 def steps_per_epoch(cfg: TrainPipelineConfig) -> int:
