@@ -94,7 +94,9 @@ def test_prior_proposals_are_scored_first_and_start_the_gaussian():
     # the first iteration's Gaussian sits at the 2 elite proposals: its mean (sample 0) is between them
     torch.testing.assert_close(calls[1][0, 0], near[0] + 0.01)
     with pytest.raises(ValueError, match="prior of shape"):
-        cem_plan(cost, 1, 2, 2, samples=4, iterations=1, elites=2, prior=prior[:, :1])
+        cem_plan(cost, 1, 2, 2, samples=4, iterations=1, elites=2, prior=prior[:, :, :1])
+    one = cem_plan(cost, 1, 2, 2, samples=4, iterations=1, elites=2, prior=prior[:, -2:-1])  # fewer than elites
+    assert one.best_cost.item() <= cost(near[:, None]).item() + 1e-9
 
 
 def test_prior_windows_come_from_the_train_split_and_travel_in_the_checkpoint(tiny_grip_dataset, tmp_path):

@@ -189,8 +189,8 @@ class DeformWMConfig(PreTrainedConfig):
             raise ValueError("policy.action_low and policy.action_high differ in length")
         if self.cem_prior_actions is not None:
             shape = np.asarray(self.cem_prior_actions, dtype=np.float64).shape
-            if len(shape) != 3 or shape[1] != self.horizon or shape[2] != len(self.action_low) or shape[0] < self.cem_elites:
-                raise ValueError(f"policy.cem_prior_actions of shape {shape}: expected (>= cem_elites={self.cem_elites}, "
+            if len(shape) != 3 or shape[0] < 1 or shape[1] != self.horizon or shape[2] != len(self.action_low):
+                raise ValueError(f"policy.cem_prior_actions of shape {shape}: expected (>= 1 sequences, "
                                  f"horizon={self.horizon}, {len(self.action_low)})")
         if self.camera_view_size is not None and not self.camera_view_size > 0:
             raise ValueError(f"policy.camera_view_size={self.camera_view_size}: expected > 0 m")

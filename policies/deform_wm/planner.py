@@ -37,7 +37,8 @@ def cem_plan(cost_fn, n_problems: int, horizon: int, action_dim: int, *, samples
              device: torch.device | str = "cpu", generator: torch.Generator | None = None,
              prior: torch.Tensor | None = None) -> CEMResult:
     """cost_fn: (B, S, T, A) normalised actions in [-1, 1] -> (B, S) costs (lower is better).
-    prior: (B, P, T, A) normalised proposals scored before the first iteration (P >= elites)."""
+    prior: (B, P, T, A) normalised proposals scored before the first iteration; the Gaussian starts at
+    the best min(elites, P) of them."""
     if pick not in CEM_PICKS:
         raise ValueError(f"pick={pick!r}: expected one of {CEM_PICKS}")
     shape = (n_problems, horizon, action_dim)
@@ -47,15 +48,16 @@ def cem_plan(cost_fn, n_problems: int, horizon: int, action_dim: int, *, samples
     history = []
     rows = torch.arange(n_problems, device=device)
     if prior is not None:
-        if prior.shape[0] != n_problems or prior.shape[2:] != shape[1:] or prior.shape[1] < elites:
-            raise ValueError(f"cem_plan: prior of shape {tuple(prior.shape)}: expected ({n_problems}, >= {elites}, "
+        if prior.shape[0] != n_problems or prior.shape[2:] != shape[1:] or prior.shape[1] < 1:
+            raise ValueError(f"cem_plan: prior of shape {tuple(prior.shape)}: expected ({n_problems}, >= 1, "
                              f"{horizon}, {action_dim})")
         proposals = prior.to(device).clamp(-1.0, 1.0)
-        elite_cost, elite_idx = cost_fn(proposals).float().topk(elites, dim=1, largest=False)
+        k = min(elites, proposals.shape[1])
+        elite_cost, elite_idx = cost_fn(proposals).float().topk(k, dim=1, largest=False)
         elite = proposals[rows[:, None], elite_idx]
         best_cost, best_actions = elite_cost[:, 0].clone(), elite[:, 0].clone()
         mean = elite.mean(dim=1)
-        std = (elite.std(dim=1, unbiased=False) if elites > 1 else std).clamp_min(min_std)
+        std = (elite.std(dim=1, unbiased=False) if k > 1 else std).clamp_min(min_std)  # one proposal: init_std
     for _ in range(iterations):
         noise = torch.randn((n_problems, samples, *shape[1:]), device=device, generator=generator)
         noise[:, 0] = 0.0  # sample 0 = the mean
