@@ -9,7 +9,7 @@
 #   px196  base at the policy's default input size, 196 px = 14 x 14 patches (the demo size: 112 px, 8 x 8)
 #   d210   base's data + 150 more random episodes (600 grips = 30.8 min: 4x the paper's interaction)
 #   and, with base's and px196's checkpoints, CEM 64 x 30 (--plan.label=c64x30) and the elite mean
-#   executed instead of the best sample (--plan.pick=mean, label mean)
+#   executed instead of the best sample (--plan.pick=mean, label mean); px196 with MPC and at 16 x 5
 # ~4 h of one core per configuration on this 2-core CPU. Results: $OUT/quality.md
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -61,16 +61,26 @@ for name in base px196; do
   evaluate $name ${name}_c64x30 --plan.samples=64 --plan.iterations=30 --plan.elites=16 --plan.label=c64x30
 done
 evaluate base base_mean --plan.pick=mean --plan.label=mean
+evaluate px196 px196_mpc --mpc=true --plan.label=mpc
+evaluate px196 px196_c16x5 --plan.samples=16 --plan.iterations=5 --plan.label=c16x5  # the oracles' budget
+evaluate px196 px196_prior --plan.prior=true --plan.label=prior
+evaluate px196 px196_prior_mpc --plan.prior=true --mpc=true --plan.label=prior_mpc
+evaluate base base_prior --plan.prior=true --plan.label=prior
 # The physics oracle (16 x 5 on the first 5 goals of each suite; 16 x 20 on 2 in-horizon goals) and
 # the precision curve: ~4 min per goal at 16 x 5 and ~20 min at 16 x 20 here (2 threads, 16 scenes).
 G=$OUT/eval_baselines
 $BIN/python benchmarks/oracle_bound.py "$G/in_horizon/goals" "$G/ood/goals" --num 5 --iterations 5 --threads 2 \
   --out "$OUT/oracle_16x5.json"
 $BIN/python benchmarks/oracle_bound.py "$G/in_horizon/goals" --num 2 --iterations 20 --threads 2 --out "$OUT/oracle_16x20.json"
+# perfect dynamics, px196_s0's own cost (its latent cost of the true rendered images), 16 x 5
+$BIN/python benchmarks/oracle_bound.py "$G/in_horizon/goals" --num 5 --iterations 5 --threads 2 \
+  --latent_cost "$OUT/train/px196_s0" --out "$OUT/oracle_latent_px196s0.json"
+$BIN/python benchmarks/oracle_bound.py "$G/in_horizon/goals" --num 5 --iterations 5 --threads 2 --image_cost \
+  --out "$OUT/oracle_image.json"  # perfect dynamics, the pixel MSE of the true images
 for suite in in_horizon ood; do
   $BIN/python benchmarks/precision_curve.py "$G/$suite/goals" --num 15 --draws 2 --levels 0.025 0.05 0.1 0.15 0.3 \
     --threads 2 | tee "$OUT/precision_$suite.md"
 done
 $BIN/python -m eval.quality "$OUT"/eval_baselines/*/results.json \
-  "$OUT"/eval_{base,ms,ctl,dagger,last,px196,d210,base_c64x30,px196_c64x30,base_mean}/*/results.json \
+  "$OUT"/eval_{base,ms,ctl,dagger,last,px196,d210,base_c64x30,px196_c64x30,base_mean,px196_mpc,px196_c16x5,px196_prior,px196_prior_mpc,base_prior}/*/results.json \
   "$OUT/oracle_16x5.json" | tee "$OUT/quality.md"
