@@ -199,6 +199,18 @@ def test_checkpoints_without_temporal_anchor_load_last_anchored(tmp_path):
     assert old.config.temporal_anchor == "last" and not old.dynamics.first_anchored
 
 
+def test_checkpoints_from_before_the_prior_load_without_it(tmp_path):
+    policy = DeformWMPolicy(tiny_config(cem_prior=True, cem_prior_actions=[[[0.0, 0.0, 0.05, 0.0]] * 2] * 3))
+    policy.save_pretrained(tmp_path)
+    assert DeformWMPolicy.from_pretrained(tmp_path).config.cem_prior  # saved with the prior: loads with it
+    cfg = json.loads((tmp_path / "config.json").read_text())
+    del cfg["cem_prior"], cfg["cem_prior_actions"]
+    (tmp_path / "config.json").write_text(json.dumps(cfg))
+    old = DeformWMPolicy.from_pretrained(tmp_path)
+    assert not old.config.cem_prior and old.config.cem_prior_actions is None
+    old.plan(np.zeros((1, 224, 224, 3), np.uint8), np.zeros((1, 224, 224, 3), np.uint8))  # plans as before
+
+
 def test_select_action_and_plan_agree_from_a_fresh_episode(policy):
     """deform-eval plans with plan(), lerobot-eval with select_action (history, warm start): from the
     same state, a fresh episode, both must give the same grips."""
