@@ -47,10 +47,10 @@ from torch import Tensor, nn
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION
 
+from .action_prior import grip_windows
 from .configuration_deform_wm import DeformWMConfig
 from .dynamics import LatentDynamics
 from .encoders import build_encoder, load_dinov2_weights
-from .action_prior import grip_windows
 from .planner import cem_plan
 from .simulator_meta import (CHECKPOINT_SIM_FILE, DATASET_SIM_FILE, cell_centres_world, check_camera,
                              read_simulator_meta, write_simulator_meta)
