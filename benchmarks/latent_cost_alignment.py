@@ -1,16 +1,26 @@
 """Does a planning cost rank shapes the way Chamfer distance does? With a perfect world model,
-CEM can only be as good as its cost. For every goal of a goal set and every grip-boundary state
-of an exported dataset (its saved particles and images), this prints the Spearman correlation
-between the true Chamfer distance (mean-L2) to the goal and each cost, and the Chamfer distance
-of the state each cost ranks first ("retrieval"): the costs are real images through a
-checkpoint's encoder, latent patches averaged over k x k windows (policy.cem_cost_pool), and
-pixel MSE for reference. "oracle" is the best state by Chamfer distance itself.
+CEM can only be as good as its cost. Every recorded state of a dataset's episodes (the cube and
+the shape after each grip, from its particles/) is rendered by the export's camera, and for each
+goal every cost ranks them: the true Chamfer distance of the particles (the reference), the pixel
+MSE of the RGB images the models see, the MSE of the height maps the renderer shades them from,
+the silhouette mismatch, and for each checkpoint its latent cost on k x k patch windows
+(policy.cem_cost_pool = k) in both cost spaces: the encoder's latents and their image under the
+patch decoder (policy.cem_cost_space=decoded). A cost that identifies shapes picks a state
+(top-1) whose true distance is near the best one's, and ranks all states like the Chamfer
+distance (Spearman rho). It separates "the image does not show the shape" from "the model
+predicts the image wrongly" without any planning, in a few minutes:
 
-    .venv/bin/python benchmarks/latent_cost_alignment.py GOALS_DIR DATASET_ROOT CHECKPOINT [CHECKPOINT ...]
-    e.g. outputs/paper/eval/goals outputs/paper/plasticine_grips outputs/paper/train/learned_seed0
+    python benchmarks/latent_cost_alignment.py outputs/q/data60 outputs/q/goals_in_horizon outputs/q/goals_ood \
+        --checkpoint outputs/q/train/px196_s0 --checkpoint outputs/q/train/first_s0
+
+Prints, per goal folder, the mean over goals of: the top-1 state's Chamfer distance / no-op, the
+mean of the top-5's / no-op, and rho, per cost; writes the same per goal as JSON with --out.
 """
 
-import sys
+from __future__ import annotations
+
+import argparse
+import json
 from pathlib import Path
 
 import numpy as np
@@ -18,53 +28,97 @@ import torch
 from scipy.stats import spearmanr
 from tqdm import tqdm
 
-from deform_dataset.export import episode_file
+from deform_dataset.render import downsample
+from deform_dataset.sim import PlasticineSim
 from eval.evaluate import resolve_checkpoint
 from eval.goals import GoalSet
 from eval.metrics import chamfer_both
-from lerobot.datasets.lerobot_dataset import LeRobotDataset
+from eval.settings import load_settings
+from policies.deform_wm.action_prior import split_episodes
 from policies.deform_wm.modeling_deform_wm import DeformWMPolicy
 
-POOLS = (1, 2, 3)
+
+def training_states(root: Path, split: str) -> np.ndarray:
+    """(M, N, 3) every recorded grip state of the split's episodes (world frame)."""
+    info = json.loads((root / "meta" / "info.json").read_text())
+    episodes = range(info["total_episodes"]) if split == "all" else split_episodes(root, split)
+    files = [root / "particles" / f"episode_{e:06d}.npz" for e in episodes]
+    missing = [str(f) for f in files if not f.is_file()]
+    if missing:
+        raise FileNotFoundError(f"{root}: no particles for {len(missing)} episode(s), e.g. {missing[0]} "
+                                "(export with particles to run this benchmark)")
+    return np.concatenate([np.load(f)["positions"] for f in files])
 
 
-def load_states(root: Path) -> tuple[torch.Tensor, list[np.ndarray]]:
-    ds = LeRobotDataset("local/alignment", root=root)
-    images, particles, cache = [], [], {}
-    for i in tqdm(range(len(ds)), desc="dataset frames"):
-        s = ds[i]
-        ep, k = int(s["episode_index"]), int(s["frame_index"])
-        if ep not in cache:
-            cache[ep] = np.load(episode_file(root / "particles", ep))["positions"]
-        images.append(s["observation.images.top"])
-        particles.append(cache[ep][k])
-    return torch.stack(images), particles
-
-
-def report(name: str, cds: list[np.ndarray], costs: list[np.ndarray]) -> None:
-    rho = [spearmanr(cd, c)[0] for cd, c in zip(cds, costs, strict=True)]
-    picked = [cd[c.argmin()] for cd, c in zip(cds, costs, strict=True)]
-    print(f"{name:<32} rho per goal {np.round(rho, 2)}  mean {np.mean(rho):.2f}   retrieval CD {np.mean(picked):.4f}")
+def views(sim: PlasticineSim, particles: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
+    """The export camera's (size, size, 3) uint8 image and (size, size) height map (m) of a state."""
+    sim.set_particles(particles)
+    rgb = downsample(sim.render(), size)
+    return rgb, downsample(sim.renderer.smooth.to_numpy(), size)
 
 
 def main() -> None:
-    goals_dir, root, runs = Path(sys.argv[1]), Path(sys.argv[2]), sys.argv[3:]
-    goals = GoalSet.load(goals_dir)
-    images, particles = load_states(root)
-    cds = [np.array([chamfer_both(g.particles, p)["chamfer_l2"] for p in particles]) for g in goals.goals]
-    print(f"{len(goals)} goals x {len(particles)} states; oracle retrieval CD {np.mean([cd.min() for cd in cds]):.4f}, "
-          f"untouched cube {np.mean([cd[0] for cd in cds]):.4f}")
-    goal_images = [torch.from_numpy(g.image_224).permute(2, 0, 1).float() / 255 for g in goals.goals]
-    report("pixel MSE", cds, [((images - gi) ** 2).mean((1, 2, 3)).numpy() for gi in goal_images])
-    for run in runs:
-        policy = DeformWMPolicy.from_pretrained(resolve_checkpoint(run)).eval()
-        z = policy.encode(images)
-        z_goals = policy.encode(np.stack([g.image_224 for g in goals.goals]))
-        for k in POOLS:
-            costs = [policy.latent_cost(z, zg, pool=k).numpy() for zg in z_goals]
-            report(f"{Path(run).name} pool {k}", cds, costs)
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("dataset", type=Path, help="a deform-export dataset with particles/")
+    ap.add_argument("goals", nargs="+", type=Path)
+    ap.add_argument("--split", default="train", help="the dataset split whose states are ranked, or 'all'")
+    ap.add_argument("--pools", type=int, nargs="+", default=[1, 2], help="patch windows of the latent costs")
+    ap.add_argument("--checkpoint", action="append", default=[], help="a world model whose latent cost to rank by")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--out", type=Path)
+    a = ap.parse_args()
+    states = training_states(a.dataset, a.split)
+    first = GoalSet.load(a.goals[0])
+    st = load_settings(goal_set=first, goals_where=a.goals[0], overrides={"sim": {"num_threads": a.threads}})
+    size = st.render.out_size
+    sim = PlasticineSim(st.sim, st.grip, st.render)
+    cube = sim.particles()
+    cand = [views(sim, p, size) for p in tqdm(states, desc="render states", unit="state")]
+    rgb = np.stack([c[0] for c in cand]).astype(np.float32) / 255
+    height = np.stack([c[1] for c in cand])
+    policies = {}
+    for path in a.checkpoint:
+        p = DeformWMPolicy.from_pretrained(str(resolve_checkpoint(path))).eval()
+        z = np.concatenate([p.encode(np.stack([c[0] for c in cand[k:k + 64]])).float().cpu().numpy()
+                            for k in range(0, len(cand), 64)])
+        policies[Path(path).name] = (p, z)
+    results = {"dataset": str(a.dataset), "states": len(states), "suites": {}}
+    for folder in a.goals:
+        gs = first if folder == a.goals[0] else GoalSet.load(folder)
+        gs.check_compatible(st.sim, st.grip, st.render, str(folder))
+        rows = []
+        for g in tqdm(gs.goals, desc=f"goals {folder.name}", unit="goal"):
+            g_rgb, g_height = views(sim, g.particles, size)
+            cd = np.array([chamfer_both(s, g.particles)["chamfer_l2"] for s in states])
+            noop = chamfer_both(cube, g.particles)["chamfer_l2"]
+            costs = {"chamfer_l2": cd,
+                     "rgb_mse": ((rgb - g_rgb.astype(np.float32) / 255) ** 2).mean(axis=(1, 2, 3)),
+                     "height_mse": ((height - g_height) ** 2).mean(axis=(1, 2)),
+                     "silhouette": ((height > 0) != (g_height > 0)).mean(axis=(1, 2))}
+            for name, (p, z) in policies.items():
+                z_goal = p.encode(g_rgb[None])
+                z_all = torch.as_tensor(z).to(z_goal)
+                for space in ("latent", "decoded") if p.patch_decoder is not None else ("latent",):
+                    p.config.cem_cost_space = space
+                    for k in a.pools:
+                        costs[f"{name} {space} pool {k}"] = p.latent_cost(z_all, z_goal, pool=k).cpu().numpy()
+            row = {}
+            for name, c in costs.items():
+                order = np.argsort(c, kind="stable")
+                row[name] = {"top1": float(cd[order[0]] / noop), "top5": float(cd[order[:5]].mean() / noop),
+                             "rho": float(spearmanr(c, cd).statistic)}
+            rows.append(row)
+        summary = {name: {k: float(np.mean([r[name][k] for r in rows])) for k in ("top1", "top5", "rho")}
+                   for name in rows[0]}
+        results["suites"][str(folder)] = {"goals": len(rows), "mean": summary, "per_goal": rows}
+        print(f"\n{folder}: {len(rows)} goals, {len(states)} states of {a.dataset} ({a.split})")
+        print("| cost | top-1 CD / noop | top-5 CD / noop | Spearman rho with CD |\n|---|---|---|---|")
+        for name, s in summary.items():
+            print(f"| {name} | {s['top1']:.3f} | {s['top5']:.3f} | {s['rho']:.3f} |")
+    if a.out:
+        a.out.parent.mkdir(parents=True, exist_ok=True)
+        a.out.write_text(json.dumps(results, indent=1))
 
 
 if __name__ == "__main__":
-    torch.set_num_threads(2)
     main()

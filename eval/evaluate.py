@@ -92,6 +92,7 @@ class PlanArgs:
     iterations: int | None = None
     elites: int | None = None
     cost_pool: int | None = None  # policy.cem_cost_pool override (patch window averaged before the cost)
+    cost_space: str | None = None  # policy.cem_cost_space override: "latent" | "decoded" (the patch decoder's pixels)
     disagreement_weight: float | None = None  # policy.cem_disagreement_weight override (ensembles)
     pick: str | None = None  # policy.cem_pick override: "best" (lowest-cost sample) | "mean" (final elite mean)
     # policy.cem_prior override: CEM first scores the training episodes' grip sequences. A checkpoint
@@ -187,6 +188,11 @@ def check_numeric_flags(args: EvalConfig) -> None:
         raise ValueError(f"--plan.label={p.label!r}: expected letters, digits, '_', '.' or '-' only")
     if p.pick is not None and p.pick not in CEM_PICKS:
         raise ValueError(f"--plan.pick={p.pick!r}: expected one of {CEM_PICKS}")
+    if p.cost_space is not None:
+        from policies.deform_wm.configuration_deform_wm import CEM_COST_SPACES
+
+        if p.cost_space not in CEM_COST_SPACES:
+            raise ValueError(f"--plan.cost_space={p.cost_space!r}: expected one of {CEM_COST_SPACES}")
     if p.disagreement_weight is not None and p.disagreement_weight < 0:
         raise ValueError(f"--plan.disagreement_weight={p.disagreement_weight}: expected >= 0")
     args.oracle.validate()
@@ -218,6 +224,9 @@ def load_policy(ckpt: Path, args: EvalConfig):
     if not 1 <= c.cem_cost_pool <= c.patches_per_side:
         raise ValueError(f"--plan.cost_pool={c.cem_cost_pool}: expected 1..{c.patches_per_side} "
                          f"(patches per side of {ckpt})")
+    if p.cost_space is not None:
+        c.cem_cost_space = p.cost_space
+        c.check_cost_space()  # as for a config.json with it: the learned encoder with its decoder
     if p.disagreement_weight is not None:
         c.cem_disagreement_weight = p.disagreement_weight
     c.cem_pick = c.cem_pick if p.pick is None else p.pick
@@ -359,7 +368,8 @@ def policy_method(name: str, ckpt: Path, policy, horizon: int) -> Method:
     c = policy.config
     return Method(name, run, {"kind": "policy", "checkpoint": str(ckpt), "encoder": c.encoder,
                               "cem": {"samples": c.cem_samples, "iterations": c.cem_iterations,
-                                      "elites": c.cem_elites, "cost_pool": c.cem_cost_pool, "horizon": horizon,
+                                      "elites": c.cem_elites, "cost_pool": c.cem_cost_pool,
+                                      "cost_space": c.cem_cost_space, "horizon": horizon,
                                       "prior": len(c.cem_prior_actions) if c.cem_prior else 0}})
 
 

@@ -243,3 +243,40 @@ def test_select_action_history_warm_start_and_reset(policy):
     assert chunk.shape == (2, policy.config.horizon, 4)
     policy.reset()
     assert policy._warm_mean is None and len(policy._z_history) == 0
+
+
+def test_decoded_cost_is_the_mse_of_the_pooled_decoded_patches():
+    """cem_cost_space=decoded: pooling the latents and then decoding equals decoding every patch
+    (bias included) and then pooling the images, because the patch decoder is linear."""
+    import torch.nn.functional as F
+
+    torch.manual_seed(0)
+    policy = DeformWMPolicy(tiny_config(cem_cost_space="decoded", cem_cost_pool=2)).eval()
+    torch.nn.init.normal_(policy.patch_decoder.bias)
+    cfg, side = policy.config, policy.config.patches_per_side
+    z, z_goal = torch.randn(3, cfg.n_patches, cfg.latent_dim), torch.randn(1, cfg.n_patches, cfg.latent_dim)
+
+    def decoded_pooled(x):  # (B, N, D) -> (B, windows, 3 p p)
+        with torch.no_grad():
+            img = policy.patch_decoder(x)
+        grid = img.reshape(x.shape[0], side, side, -1).permute(0, 3, 1, 2)
+        return F.avg_pool2d(grid, 2, ceil_mode=True).flatten(2).transpose(1, 2)
+
+    want = (decoded_pooled(z) - decoded_pooled(z_goal)).pow(2).mean(dim=(1, 2))
+    torch.testing.assert_close(policy.latent_cost(z, z_goal), want, rtol=1e-4, atol=1e-6)
+    policy.config.cem_cost_space = "latent"
+    assert not torch.allclose(policy.latent_cost(z, z_goal), want)
+    policy.config.cem_cost_space = "decoded"
+    cur, goal = torch.rand(2, 3, 224, 224), torch.rand(2, 3, 224, 224)
+    actions, info = policy.plan(cur, goal)  # the plan's cost is the decoded cost of its rollout
+    cost = policy.latent_cost(policy.rollout(cur, actions)[:, -1], policy.encode(goal)).numpy()
+    np.testing.assert_allclose(info["final_cost"], cost, rtol=0.05, atol=1e-3)
+
+
+@pytest.mark.parametrize("kw, expected", [
+    (dict(cem_cost_space="pixels"), r"policy.cem_cost_space='pixels': expected one of \('latent', 'decoded'\)"),
+    (dict(cem_cost_space="decoded", recon_weight=0.0), "needs the patch decoder .* recon_weight=0.0"),
+])
+def test_cost_space_errors_name_the_field(kw, expected):
+    with pytest.raises(ValueError, match=expected):
+        tiny_config(**kw)

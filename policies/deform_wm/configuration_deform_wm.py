@@ -29,6 +29,7 @@ from policies.deform_wm.planner import CEM_PICKS
 ENCODERS = ("learned", "dinov2")
 SCHEDULES = ("constant", "cosine")
 CEM_COSTS = ("final", "sum")
+CEM_COST_SPACES = ("latent", "decoded")
 TEMPORAL_ANCHORS = ("first", "last")
 
 
@@ -121,6 +122,11 @@ class DeformWMConfig(PreTrainedConfig):
     # Per-patch distances of the learned encoder are dominated by surface texture; averaging
     # 2 x 2 patches keeps the silhouette (benchmarks/latent_cost_alignment.py measures this).
     cem_cost_pool: int = 2
+    # Where the cost compares the pooled patches: "latent", the encoder's (LayerNorm'd) latents, or
+    # "decoded", their image under the linear patch decoder (recon_weight > 0): a metric on the
+    # latents that keeps only what shows in the pixels (benchmarks/latent_cost_alignment.py ranks
+    # shapes by both; the policy README has the figures).
+    cem_cost_space: str = "latent"
     cem_disagreement_weight: float = 0.0  # ensemble_size > 1 only
     # CEM first scores the training episodes' own horizon-grip sequences (and the warm start) and
     # starts its Gaussian at their elites (action_prior.py): the model is most right on those grips.
@@ -158,6 +164,7 @@ class DeformWMConfig(PreTrainedConfig):
             raise ValueError(f"policy.cem_pick={self.cem_pick!r}: expected one of {CEM_PICKS}")
         if self.temporal_anchor not in TEMPORAL_ANCHORS:
             raise ValueError(f"policy.temporal_anchor={self.temporal_anchor!r}: expected one of {TEMPORAL_ANCHORS}")
+        self.check_cost_space()
         if not 1 <= self.cem_cost_pool <= self.patches_per_side:
             raise ValueError(f"policy.cem_cost_pool={self.cem_cost_pool}: expected 1..{self.patches_per_side} "
                              f"(patches per side)")
@@ -195,6 +202,14 @@ class DeformWMConfig(PreTrainedConfig):
                                  f"horizon={self.horizon}, {len(self.action_low)})")
         if self.camera_view_size is not None and not self.camera_view_size > 0:
             raise ValueError(f"policy.camera_view_size={self.camera_view_size}: expected > 0 m")
+
+    def check_cost_space(self) -> None:
+        if self.cem_cost_space not in CEM_COST_SPACES:
+            raise ValueError(f"policy.cem_cost_space={self.cem_cost_space!r}: expected one of {CEM_COST_SPACES}")
+        if self.cem_cost_space == "decoded" and (self.encoder != "learned" or self.recon_weight <= 0):
+            raise ValueError(f"policy.cem_cost_space=decoded needs the patch decoder of the learned encoder "
+                             f"(policy.encoder=learned, policy.recon_weight > 0), got encoder={self.encoder!r}, "
+                             f"recon_weight={self.recon_weight}")
 
     @property
     def patches_per_side(self) -> int:

@@ -329,7 +329,9 @@ class DeformWMPolicy(PreTrainedPolicy):
 
     def latent_cost(self, z: Tensor, z_goal: Tensor, pool: int | None = None) -> Tensor:
         """Planning cost: MSE between patch latents (..., N, D) after averaging k x k windows
-        of the patch grid (k = ``pool``, default ``cem_cost_pool``) -> (...)."""
+        of the patch grid (k = ``pool``, default ``cem_cost_pool``) -> (...); with
+        ``cem_cost_space="decoded"`` between the patch decoder's images of those averages (it is
+        linear, so they are the averages of the decoded patches, and its bias cancels)."""
         k = pool or self.config.cem_cost_pool
         z, z_goal = torch.broadcast_tensors(z.float(), z_goal.float())
         if k > 1:
@@ -340,7 +342,10 @@ class DeformWMPolicy(PreTrainedPolicy):
                 return F.avg_pool2d(grid, k, ceil_mode=True).flatten(2).transpose(1, 2).reshape(*lead, -1, d)
 
             z, z_goal = pool_windows(z), pool_windows(z_goal)
-        return (z - z_goal).pow(2).mean(dim=(-2, -1))
+        diff = z - z_goal
+        if self.config.cem_cost_space == "decoded":
+            diff = F.linear(diff, self.patch_decoder.weight.detach().float())
+        return diff.pow(2).mean(dim=(-2, -1))
 
     def disagreement(self, z_members: Tensor) -> Tensor:
         """Ensemble spread of predicted latents (K, ..., N, D) -> (...): the variance over members,
