@@ -52,7 +52,7 @@ def dynamics_flops(cfg: DeformWMConfig, frames: int, key_frames: int | None = No
 
 def make_policy(**kw) -> DeformWMPolicy:
     kw.setdefault("camera_view_size", RenderConfig().view_size)  # what deform-export's meta would give
-    cfg = DeformWMConfig(device="cpu", input_features={"observation.images.top": PolicyFeature(FeatureType.VISUAL, (3, 224, 224))},
+    cfg = DeformWMConfig(device="cpu", cem_prior=False, input_features={"observation.images.top": PolicyFeature(FeatureType.VISUAL, (3, 224, 224))},
                          output_features={"action": PolicyFeature(FeatureType.ACTION, (4,))}, **kw)
     return DeformWMPolicy(cfg)
 
@@ -101,7 +101,7 @@ def main():
     ap.add_argument("--kv-cache-only", action="store_true", help="only the ceiling and the key/value cache comparison")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    cfg = DeformWMConfig(device="cpu")
+    cfg = DeformWMConfig(device="cpu", cem_prior=False)
     reps = 1 if args.quick else 3
     REPEATS = 1 if args.quick else args.repeats
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; model: {cfg.n_history} x {cfg.n_patches} tokens, "

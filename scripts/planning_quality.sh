@@ -8,8 +8,12 @@
 #   last   base with --policy.temporal_anchor=last (the default before the planner's key/value cache)
 #   px196  base at the policy's default input size, 196 px = 14 x 14 patches (the demo size: 112 px, 8 x 8)
 #   d210   base's data + 150 more random episodes (600 grips = 30.8 min: 4x the paper's interaction)
+#   e30, px196e30  base and px196 trained 30 epochs instead of 10 (750 steps), evaluated with the prior
 #   and, with base's and px196's checkpoints, CEM 64 x 30 (--plan.label=c64x30) and the elite mean
-#   executed instead of the best sample (--plan.pick=mean, label mean); px196 with MPC and at 16 x 5
+#   executed instead of the best sample (--plan.pick=mean, label mean); px196 with MPC and at 16 x 5;
+#   the data prior (--plan.prior=true) and the cost through the patch decoder (--plan.cost_space=decoded).
+# The models train with the prior off (--policy.cem_prior=false, the default before 2026-12-15) so that
+# every row but the prior's plans as measured; the prior rows turn it on at evaluation.
 # ~4 h of one core per configuration on this 2-core CPU. Results: $OUT/quality.md
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -17,7 +21,7 @@ export HF_HUB_OFFLINE=1 SVT_LOG=1 OMP_NUM_THREADS=1
 OUT=${QUALITY_OUT:-outputs/planning_quality}
 BIN=.venv/bin
 SIM="--sim.n_particles=3000 --sim.grid_size=48"
-MODEL="--policy.depth=3 --policy.width=192 --policy.n_heads=3 --policy.mlp_dim=768 --policy.encoder_input_size=112"
+MODEL="--policy.depth=3 --policy.width=192 --policy.n_heads=3 --policy.mlp_dim=768 --policy.encoder_input_size=112 --policy.cem_prior=false"
 mkdir -p "$OUT"
 [ -f "$OUT/data60/meta/info.json" ] || $BIN/deform-export --root="$OUT/data60" --repo_id=local/data60 --episodes=60 \
   --val_episodes=10 --workers=2 $SIM
@@ -52,6 +56,8 @@ for s in 0 1 2; do
   train ctl $s "$OUT/data85"
   train px196 $s "$OUT/data60" --policy.encoder_input_size=196
   train d210 $s "$OUT/data210"
+  train e30 $s "$OUT/data60" --epochs=30
+  train px196e30 $s "$OUT/data60" --policy.encoder_input_size=196 --epochs=30
   [ -f "$OUT/data_r1_s$s/meta/info.json" ] || $BIN/deform-collect --policy.path="$OUT/train/base_s$s" \
     --dataset.root="$OUT/data60" --output_root="$OUT/data_r1_s$s" --goals.num=25
   train dagger $s "$OUT/data_r1_s$s"
@@ -66,6 +72,14 @@ evaluate px196 px196_c16x5 --plan.samples=16 --plan.iterations=5 --plan.label=c1
 evaluate px196 px196_prior --plan.prior=true --plan.label=prior
 evaluate px196 px196_prior_mpc --plan.prior=true --mpc=true --plan.label=prior_mpc
 evaluate base base_prior --plan.prior=true --plan.label=prior
+evaluate base base_dec --plan.cost_space=decoded --plan.label=dec
+evaluate px196 px196_dec --plan.cost_space=decoded --plan.label=dec
+evaluate e30 e30_prior --plan.prior=true --plan.label=prior  # against base_prior
+evaluate px196e30 px196e30_prior --plan.prior=true --plan.label=prior  # against px196_prior
+# which cost ranks the training data's shapes like the Chamfer distance (no planning; minutes)
+$BIN/python benchmarks/latent_cost_alignment.py "$OUT/data60" "$OUT/eval_baselines/in_horizon/goals" \
+  "$OUT/eval_baselines/ood/goals" --checkpoint "$OUT/train/px196_s0" --checkpoint "$OUT/train/base_s0" \
+  --out "$OUT/cost_alignment.json" | tee "$OUT/cost_alignment.md"
 # The physics oracle (16 x 5 on the first 5 goals of each suite; 16 x 20 on 2 in-horizon goals) and
 # the precision curve: ~4 min per goal at 16 x 5 and ~20 min at 16 x 20 here (2 threads, 16 scenes).
 G=$OUT/eval_baselines
@@ -82,5 +96,5 @@ for suite in in_horizon ood; do
     --threads 2 | tee "$OUT/precision_$suite.md"
 done
 $BIN/python -m eval.quality "$OUT"/eval_baselines/*/results.json \
-  "$OUT"/eval_{base,ms,ctl,dagger,last,px196,d210,base_c64x30,px196_c64x30,base_mean,px196_mpc,px196_c16x5,px196_prior,px196_prior_mpc,base_prior}/*/results.json \
+  "$OUT"/eval_{base,ms,ctl,dagger,last,px196,d210,base_c64x30,px196_c64x30,base_mean,px196_mpc,px196_c16x5,px196_prior,px196_prior_mpc,base_prior,base_dec,px196_dec,e30_prior,px196e30_prior}/*/results.json \
   "$OUT/oracle_16x5.json" | tee "$OUT/quality.md"

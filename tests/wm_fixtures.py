@@ -86,7 +86,8 @@ def tiny_grip_dataset(tmp_path_factory) -> tuple[Path, str]:
 
 
 TINY = dict(device="cpu", camera_view_size=0.5, encoder_input_size=56, latent_dim=32, width=32, depth=2, n_heads=2, mlp_dim=64,
-            action_embed_hidden=16, cem_samples=8, cem_iterations=3, cem_elites=2, horizon=2)
+            action_embed_hidden=16, cem_samples=8, cem_iterations=3, cem_elites=2, horizon=2,
+            cem_prior=False)  # built without a dataset: no training grips to propose
 
 TINY_FLAGS = ["--policy.encoder_input_size=56", "--policy.latent_dim=32", "--policy.width=32",
               "--policy.depth=1", "--policy.n_heads=2", "--policy.mlp_dim=64", "--policy.action_embed_hidden=16",

@@ -1,11 +1,12 @@
 """DeformWMConfig: every constant of the world-model policy (encoder, dynamics, loss, CEM).
 
 Registered as LeRobot policy type ``deform_wm``. The sizes are the paper's (depth 6, width
-384, batch 8, 10 epochs, history 3, CEM 16 x 20); tests override them with tiny values. Five
+384, batch 8, 10 epochs, history 3, CEM 16 x 20); tests override them with tiny values. Six
 defaults differ from the paper because they measurably plan better on its protocol (the
 policy README has the figures; each can be switched back): a patch-reconstruction loss for
 the learned encoder, gripper-frame action features, residual (delta) prediction, AdamW 5e-4
-with warmup and cosine decay (the paper: 1e-4 constant) and a cost on 2 x 2 patch averages.
+with warmup and cosine decay (the paper: 1e-4 constant), a cost on 2 x 2 patch averages, and
+CEM that first scores the training data's own grip sequences (cem_prior).
 Choices the paper leaves open, fixed here:
 - 6 heads of 64 (SDPA's fast path prefers head dim 64) and MLP 4 x 384 = 1536;
 - the policy normalises actions itself (min-max to [-1, 1] from the dataset stats it
@@ -131,9 +132,10 @@ class DeformWMConfig(PreTrainedConfig):
     # CEM first scores the training episodes' own horizon-grip sequences (and the warm start) and
     # starts its Gaussian at their elites (action_prior.py): the model is most right on those grips.
     # cem_prior_actions (P, horizon, A) in dataset units is read from the dataset's train split when
-    # the policy is built for training with it on, and kept here so a checkpoint needs no dataset.
-    # Off by default: it helped on 50 training episodes and hurt on the demo's 16 (policy README).
-    cem_prior: bool = False
+    # the policy is built for training, and kept here so a checkpoint needs no dataset. Checkpoints
+    # saved before the field existed load with it off. A policy built without a dataset must set it
+    # false or pass the sequences (planning refuses an empty prior).
+    cem_prior: bool = True
     cem_prior_actions: list[list[list[float]]] | None = None
     plan_bf16: bool = True  # bf16 autocast for planning, rollouts and the frozen encoder
     # Rollouts keep each frame's keys and values and compute only the new frame per step (the same

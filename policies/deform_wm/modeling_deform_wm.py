@@ -150,10 +150,14 @@ class DeformWMPolicy(PreTrainedPolicy):
         without reading ``encoder_weights``: a checkpoint already holds the DINOv2 weights.
         Also reads the checkpoint's deform_sim.json (its training data's simulator)."""
         config_file = Path(pretrained_name_or_path) / "config.json"
-        if config_file.is_file() and "temporal_anchor" not in json.loads(config_file.read_text()):
+        saved = json.loads(config_file.read_text()) if config_file.is_file() else None
+        if saved is not None and "temporal_anchor" not in saved:
             # saved before the field existed, so trained last-anchored (also when make_policy passes the config)
             kwargs["config"] = kwargs.get("config") or DeformWMConfig.from_pretrained(pretrained_name_or_path)
             kwargs["config"].temporal_anchor = "last"
+        if saved is not None and "cem_prior" not in saved:  # saved before the prior existed: it holds none
+            kwargs["config"] = kwargs.get("config") or DeformWMConfig.from_pretrained(pretrained_name_or_path)
+            kwargs["config"].cem_prior = False
         cls._loading_checkpoint = True
         try:
             policy = super().from_pretrained(pretrained_name_or_path, strict=strict, **kwargs)
