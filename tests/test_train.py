@@ -120,6 +120,8 @@ def test_deform_train_writes_curves_and_card(tiny_real_export, tmp_path):
     assert train_cfg["dataset"]["episodes"] == [0, 1, 2] and train_cfg["steps"] == 6
     card = (out / "checkpoints" / "last" / "pretrained_model" / "README.md").read_text()
     assert "{{evaluation}}" in card and f"{curves['val'][-1]['mse']:.5f}" in card and "| `depth` | `1` |" in card
+    windows = json.loads((out / "checkpoints" / "last" / "pretrained_model" / "config.json").read_text())["cem_prior_actions"]
+    assert f"latent cost on 2 x 2 patch averages, first the {len(windows)} training grip sequences" in card
     # resumed as with lerobot-train: lerobot's own train_config.json, and the curves grow by the new checkpoint
     run([str(BIN / "deform-train"), f"--config_path={out / 'checkpoints/last/pretrained_model/train_config.json'}",
          "--resume=true", "--steps=9"], cwd=tmp_path)

@@ -211,7 +211,8 @@ def write_model_card(pretrained_dir: Path, cfg, curves: dict, facts: dict) -> Pa
         ("train_bf16", p.train_bf16), ("dataset", f"{cfg.dataset.repo_id} ({cfg.dataset.root})"),
         ("train episodes", len(cfg.dataset.episodes or [])),
         ("CEM", f"{p.cem_samples} samples x {p.cem_iterations} iterations, top-{p.cem_elites}, horizon {p.horizon}, "
-                f"cost on {p.cem_cost_pool} x {p.cem_cost_pool} patch averages")])
+                f"{p.cem_cost_space} cost on {p.cem_cost_pool} x {p.cem_cost_pool} patch averages"
+                + (f", first the {len(p.cem_prior_actions or [])} training grip sequences" if p.cem_prior else ""))])
     values = {"config": "| setting | value |\n|---|---|\n" + table, "final_train_mse": f"{final_train:.5f}",
               "final_val_mse": f"{final_val:.5f}", "final_val_copy_mse": f"{final_copy:.5f}", "encoder": p.encoder, "repo_id": str(cfg.dataset.repo_id),
               "steps": str(cfg.steps)}
