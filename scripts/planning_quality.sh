@@ -74,6 +74,8 @@ evaluate px196 px196_prior_mpc --plan.prior=true --mpc=true --plan.label=prior_m
 evaluate base base_prior --plan.prior=true --plan.label=prior
 evaluate base base_dec --plan.cost_space=decoded --plan.label=dec
 evaluate px196 px196_dec --plan.cost_space=decoded --plan.label=dec
+evaluate px196 px196_prior_c64x30 --plan.prior=true --plan.samples=64 --plan.iterations=30 --plan.elites=16 \
+  --plan.label=prior_c64x30
 evaluate e30 e30_prior --plan.prior=true --plan.label=prior  # against base_prior
 evaluate px196e30 px196e30_prior --plan.prior=true --plan.label=prior  # against px196_prior
 # which cost ranks the training data's shapes like the Chamfer distance (no planning; minutes)
@@ -96,5 +98,5 @@ for suite in in_horizon ood; do
     --threads 2 | tee "$OUT/precision_$suite.md"
 done
 $BIN/python -m eval.quality "$OUT"/eval_baselines/*/results.json \
-  "$OUT"/eval_{base,ms,ctl,dagger,last,px196,d210,base_c64x30,px196_c64x30,base_mean,px196_mpc,px196_c16x5,px196_prior,px196_prior_mpc,base_prior,base_dec,px196_dec,e30_prior,px196e30_prior}/*/results.json \
+  "$OUT"/eval_{base,ms,ctl,dagger,last,px196,d210,base_c64x30,px196_c64x30,base_mean,px196_mpc,px196_c16x5,px196_prior,px196_prior_mpc,base_prior,base_dec,px196_dec,px196_prior_c64x30,e30_prior,px196e30_prior}/*/results.json \
   "$OUT/oracle_16x5.json" | tee "$OUT/quality.md"
