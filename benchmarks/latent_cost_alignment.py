@@ -28,6 +28,7 @@ import torch
 from scipy.stats import spearmanr
 from tqdm import tqdm
 
+from deform_dataset.export import episode_file
 from deform_dataset.render import downsample
 from deform_dataset.sim import PlasticineSim
 from eval.evaluate import resolve_checkpoint
@@ -42,7 +43,7 @@ def training_states(root: Path, split: str) -> np.ndarray:
     """(M, N, 3) every recorded grip state of the split's episodes (world frame)."""
     info = json.loads((root / "meta" / "info.json").read_text())
     episodes = range(info["total_episodes"]) if split == "all" else split_episodes(root, split)
-    files = [root / "particles" / f"episode_{e:06d}.npz" for e in episodes]
+    files = [episode_file(root / "particles", e) for e in episodes]
     missing = [str(f) for f in files if not f.is_file()]
     if missing:
         raise FileNotFoundError(f"{root}: no particles for {len(missing)} episode(s), e.g. {missing[0]} "
