@@ -80,8 +80,7 @@ def main() -> None:
     policies = {}
     for path in a.checkpoint:
         p = DeformWMPolicy.from_pretrained(str(resolve_checkpoint(path))).eval()
-        z = np.concatenate([p.encode(np.stack([c[0] for c in cand[k:k + 64]])).float().cpu().numpy()
-                            for k in range(0, len(cand), 64)])
+        z = torch.cat([p.encode(np.stack([c[0] for c in cand[k:k + 64]])) for k in range(0, len(cand), 64)])
         policies[Path(path).name] = (p, z)
     results = {"dataset": str(a.dataset), "states": len(states), "suites": {}}
     for folder in a.goals:
@@ -98,11 +97,9 @@ def main() -> None:
                      "silhouette": ((height > 0) != (g_height > 0)).mean(axis=(1, 2))}
             for name, (p, z) in policies.items():
                 z_goal = p.encode(g_rgb[None])
-                z_all = torch.as_tensor(z).to(z_goal)
                 for space in ("latent", "decoded") if p.patch_decoder is not None else ("latent",):
-                    p.config.cem_cost_space = space
                     for k in a.pools:
-                        costs[f"{name} {space} pool {k}"] = p.latent_cost(z_all, z_goal, pool=k).cpu().numpy()
+                        costs[f"{name} {space} pool {k}"] = p.latent_cost(z, z_goal, pool=k, space=space).numpy()
             row = {}
             for name, c in costs.items():
                 order = np.argsort(c, kind="stable")

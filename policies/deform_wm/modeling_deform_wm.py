@@ -56,6 +56,10 @@ from .simulator_meta import (CHECKPOINT_SIM_FILE, DATASET_SIM_FILE, cell_centres
                              read_simulator_meta, write_simulator_meta)
 
 
+# config fields added after checkpoints were first saved -> the value those checkpoints behave as
+LEGACY_DEFAULTS = {"temporal_anchor": "last", "cem_prior": False}
+
+
 def _autocast(device: torch.device, enabled: bool):
     if not enabled or device.type not in ("cpu", "cuda"):
         return nullcontext()
@@ -151,13 +155,13 @@ class DeformWMPolicy(PreTrainedPolicy):
         Also reads the checkpoint's deform_sim.json (its training data's simulator)."""
         config_file = Path(pretrained_name_or_path) / "config.json"
         saved = json.loads(config_file.read_text()) if config_file.is_file() else None
-        if saved is not None and "temporal_anchor" not in saved:
-            # saved before the field existed, so trained last-anchored (also when make_policy passes the config)
+        # Fields a checkpoint saved before they existed must not take today's default (also when
+        # make_policy passes the config): it was trained last-anchored, and it holds no prior.
+        legacy = {} if saved is None else {k: v for k, v in LEGACY_DEFAULTS.items() if k not in saved}
+        if legacy:
             kwargs["config"] = kwargs.get("config") or DeformWMConfig.from_pretrained(pretrained_name_or_path)
-            kwargs["config"].temporal_anchor = "last"
-        if saved is not None and "cem_prior" not in saved:  # saved before the prior existed: it holds none
-            kwargs["config"] = kwargs.get("config") or DeformWMConfig.from_pretrained(pretrained_name_or_path)
-            kwargs["config"].cem_prior = False
+            for key, value in legacy.items():
+                setattr(kwargs["config"], key, value)
         cls._loading_checkpoint = True
         try:
             policy = super().from_pretrained(pretrained_name_or_path, strict=strict, **kwargs)
@@ -331,11 +335,11 @@ class DeformWMPolicy(PreTrainedPolicy):
             return per_sample + extra, info
         return mse + extra, info
 
-    def latent_cost(self, z: Tensor, z_goal: Tensor, pool: int | None = None) -> Tensor:
+    def latent_cost(self, z: Tensor, z_goal: Tensor, pool: int | None = None, space: str | None = None) -> Tensor:
         """Planning cost: MSE between patch latents (..., N, D) after averaging k x k windows
-        of the patch grid (k = ``pool``, default ``cem_cost_pool``) -> (...); with
-        ``cem_cost_space="decoded"`` between the patch decoder's images of those averages (it is
-        linear, so they are the averages of the decoded patches, and its bias cancels)."""
+        of the patch grid (k = ``pool``, default ``cem_cost_pool``) -> (...); in ``space``
+        "decoded" (default ``cem_cost_space``) between the patch decoder's images of those averages
+        (it is linear, so they are the averages of the decoded patches, and its bias cancels)."""
         k = pool or self.config.cem_cost_pool
         z, z_goal = torch.broadcast_tensors(z.float(), z_goal.float())
         if k > 1:
@@ -347,7 +351,7 @@ class DeformWMPolicy(PreTrainedPolicy):
 
             z, z_goal = pool_windows(z), pool_windows(z_goal)
         diff = z - z_goal
-        if self.config.cem_cost_space == "decoded":
+        if (space or self.config.cem_cost_space) == "decoded":
             diff = F.linear(diff, self.patch_decoder.weight.detach().float())
         return diff.pow(2).mean(dim=(-2, -1))
 
