@@ -98,6 +98,9 @@ class PlanArgs:
     # policy.cem_prior override: CEM first scores the training episodes' grip sequences. A checkpoint
     # trained without it reads them from the dataset its train_config.json names.
     prior: bool | None = None
+    # One method planning with all --policy.path checkpoints together (policies/deform_wm/joint_plan.py):
+    # each candidate is scored by every model, relative to its cost of the current state.
+    joint: bool = False
     # A name for these planner overrides, added to every policy's method name (deform_wm[learned]+LABEL@run),
     # so runs of the same checkpoints with other planner settings stay apart in results and eval.quality.
     label: str = ""
@@ -195,6 +198,9 @@ def check_numeric_flags(args: EvalConfig) -> None:
             raise ValueError(f"--plan.cost_space={p.cost_space!r}: expected one of {CEM_COST_SPACES}")
     if p.disagreement_weight is not None and p.disagreement_weight < 0:
         raise ValueError(f"--plan.disagreement_weight={p.disagreement_weight}: expected >= 0")
+    if p.joint and len(split_policy_paths(args)) < 2:
+        raise ValueError(f"--plan.joint=true needs at least 2 --policy.path checkpoints, got "
+                         f"{len(split_policy_paths(args))}")
     args.oracle.validate()
     spec = args.goals.resolved(args.plan.horizon or DEFAULT_HORIZON)
     if spec["max_grips"] < spec["min_grips"]:
@@ -371,6 +377,34 @@ def policy_method(name: str, ckpt: Path, policy, horizon: int) -> Method:
                                       "elites": c.cem_elites, "cost_pool": c.cem_cost_pool,
                                       "cost_space": c.cem_cost_space, "horizon": horizon,
                                       "prior": len(c.cem_prior_actions) if c.cem_prior else 0}})
+
+
+class JointPlanner:
+    """Several checkpoints as one planner with a policy's plan(); the first one's config drives CEM."""
+
+    def __init__(self, policies):
+        from policies.deform_wm.joint_plan import check_members
+
+        check_members(policies)
+        self.policies, self.config = policies, policies[0].config
+
+    def plan(self, current_images, goal_images, horizon=None):
+        from policies.deform_wm.joint_plan import plan_jointly
+
+        return plan_jointly(self.policies, current_images, goal_images, horizon)
+
+
+def joint_method(ckpts: list[Path], policies, horizon: int, label: str = "") -> Method:
+    from eval.quality import config_name
+
+    if len(policies) < 2:
+        raise ValueError(f"--plan.joint=true needs at least 2 --policy.path checkpoints, got {len(policies)}")
+    run = config_name(_run_name(ckpts[0]))  # one configuration's seeds: its name without the seed suffix
+    name = f"deform_wm[{policies[0].config.encoder}]+joint" + (f"+{label}" if label else "") + f"@{run}"
+    m = policy_method(name, ckpts[0], JointPlanner(policies), horizon)
+    m.describe = m.describe | {"kind": "joint", "checkpoints": [str(c) for c in ckpts]}
+    del m.describe["checkpoint"]
+    return m
 
 
 def plan_open_loop(policy, name, goal_set, executor, s: RunSettings) -> list[GoalRun]:
@@ -565,7 +599,10 @@ def run(args: EvalConfig) -> dict:
                                      spec["max_grips"], spec["seed_base"], progress=lambda k: goal_bar.update(1))
         goals_path = goal_set.save(out_dir / "goals")
 
-    methods = [policy_method(n, c, p, r.run.horizon) for n, c, p in zip(r.names, r.ckpts, r.policies, strict=True)]
+    if args.plan.joint:
+        methods = [joint_method(r.ckpts, r.policies, r.run.horizon, args.plan.label)]
+    else:
+        methods = [policy_method(n, c, p, r.run.horizon) for n, c, p in zip(r.names, r.ckpts, r.policies, strict=True)]
     if args.baselines:
         methods += baselines(args.random.draws)
     if args.oracle.enabled:

@@ -275,3 +275,19 @@ def test_console_script_reports_missing_checkpoint(tmp_path):
     proc = subprocess.run([str(exe), f"--policy.path={tmp_path / 'missing'}", f"--output_dir={tmp_path / 'o'}",
                            *TINY_SIM_FLAGS], capture_output=True, text=True, timeout=120)
     assert proc.returncode != 0 and "no checkpoint there" in proc.stderr
+
+
+def test_joint_plan_is_one_method_over_all_checkpoints(artefacts, tmp_path):
+    base, goals, ckpt = artefacts
+    other = make_tiny_checkpoint(tmp_path / "run_s1")
+    out = base / "joint"
+    r = main([f"--policy.path={ckpt}", f"--policy.path={other}", f"--goals.path={goals}", f"--output_dir={out}",
+              "--plan.joint=true", "--baselines=false", "--plan.horizon=2", "--update_cards=false"])
+    (name, m), = r["methods"].items()
+    assert name == "deform_wm[learned]+joint@run" and m["kind"] == "joint"
+    assert m["checkpoints"] == [str(ckpt), str(other)] and "checkpoint" not in m
+    assert all(len(g["actions"]) == 2 for g in m["per_goal"])
+    assert all(0 < g["final_latent_cost"] < 10 for g in m["per_goal"])  # relative to the start's cost
+    with pytest.raises(ValueError, match="--plan.joint=true needs at least 2"):
+        main([f"--policy.path={ckpt}", f"--goals.path={goals}", f"--output_dir={base / 'joint1'}",
+              "--plan.joint=true", "--baselines=false", "--update_cards=false"])

@@ -280,3 +280,57 @@ def test_decoded_cost_is_the_mse_of_the_pooled_decoded_patches():
 def test_cost_space_errors_name_the_field(kw, expected):
     with pytest.raises(ValueError, match=expected):
         tiny_config(**kw)
+
+
+def _untrained_pair(seed_b: int):
+    """Two tiny policies whose dynamics predict change (the zero-initialised delta head would not)."""
+    torch.manual_seed(0)
+    a = DeformWMPolicy(tiny_config(seed=3, plan_bf16=False)).eval()
+    for dyn in a.members:
+        torch.nn.init.normal_(dyn.head.weight, std=0.2)
+    torch.manual_seed(seed_b)
+    b = DeformWMPolicy(tiny_config(seed=3, plan_bf16=False)).eval()
+    for dyn in b.members:
+        torch.nn.init.normal_(dyn.head.weight, std=0.2)
+    return a, b
+
+
+def test_joint_plan_of_one_model_twice_is_its_own_plan():
+    """Dividing by the start state's cost rescales each problem's costs, so CEM ranks, samples and
+    plans exactly as the single model does; the reported cost is relative to the start's."""
+    from policies.deform_wm.joint_plan import plan_jointly
+
+    a, _ = _untrained_pair(1)
+    twin = DeformWMPolicy(tiny_config(seed=3, plan_bf16=False)).eval()
+    twin.load_state_dict(a.state_dict())
+    cur, goal = torch.rand(2, 3, 224, 224), torch.rand(2, 3, 224, 224)
+    single, info = a.plan(cur, goal)
+    joint, jinfo = plan_jointly([a, twin], cur, goal)
+    np.testing.assert_allclose(joint, single, atol=1e-6)
+    start = a.latent_cost(a.encode(cur), a.encode(goal)).numpy()
+    np.testing.assert_allclose(jinfo["final_cost"], info["final_cost"] / start, rtol=1e-5)
+
+
+def test_joint_plan_cost_is_the_members_mean_relative_cost():
+    from policies.deform_wm.joint_plan import plan_jointly
+
+    a, b = _untrained_pair(7)
+    cur, goal = torch.rand(3, 3, 224, 224), torch.rand(3, 3, 224, 224)
+    actions, info = plan_jointly([a, b], cur, goal, horizon=2)
+    assert actions.shape == (3, 2, 4) and info["cem_costs"].shape == (3, a.config.cem_iterations)
+    rel = [(p.latent_cost(p.rollout(cur, actions)[:, -1], p.encode(goal))
+            / p.latent_cost(p.encode(cur), p.encode(goal))).numpy() for p in (a, b)]
+    np.testing.assert_allclose(info["final_cost"], (rel[0] + rel[1]) / 2, rtol=1e-4)
+    assert not np.allclose(rel[0], rel[1], rtol=1e-3)  # the two models disagree: both terms count
+
+
+def test_joint_plan_refuses_members_of_other_action_ranges():
+    from policies.deform_wm.joint_plan import plan_jointly
+
+    a, b = _untrained_pair(7)
+    cur = torch.rand(1, 3, 224, 224)
+    with pytest.raises(ValueError, match="at least 2 policies"):
+        plan_jointly([a], cur, cur)
+    b.action_high.mul_(2)
+    with pytest.raises(ValueError, match="policy 1 has action_high=.*one dataset's action range"):
+        plan_jointly([a, b], cur, cur)

@@ -414,10 +414,8 @@ class DeformWMPolicy(PreTrainedPolicy):
             return self._rollout_normalized(z, a_hist, actions).float()
 
     # ---- planning --------------------------------------------------------------------
-    @torch.no_grad()
-    def _plan_latent(self, z_hist: Tensor, a_hist: Tensor, z_goal: Tensor, horizon: int,
-                     init_mean: Tensor | None) -> tuple[Tensor, dict]:
-        """CEM for B problems at once; returns normalised plans (B, T, A) and info."""
+    def planning_cost(self, z_hist: Tensor, a_hist: Tensor, z_goal: Tensor, horizon: int):
+        """CEM's cost_fn for B problems: normalised candidates (B, S, T, A) -> (B, S)."""
         cfg = self.config
         b = z_hist.shape[0]
         micro = max(1, cfg.plan_microbatch)
@@ -438,14 +436,25 @@ class DeformWMPolicy(PreTrainedPolicy):
                 costs.append(cost)
             return torch.cat(costs).reshape(b, s)
 
+        return cost_fn
+
+    def run_cem(self, cost_fn, b: int, horizon: int, init_mean: Tensor | None = None):
+        """cem_plan with this policy's CEM settings, seed and prior proposals."""
+        cfg = self.config
         gen = None
         if cfg.seed is not None:
             gen = torch.Generator(device=self.device).manual_seed(cfg.seed)
-        res = cem_plan(cost_fn, b, horizon, len(cfg.action_low), samples=cfg.cem_samples,
-                       iterations=cfg.cem_iterations, elites=cfg.cem_elites, init_mean=init_mean,
-                       init_std=cfg.cem_init_std, min_std=cfg.cem_min_std, momentum=cfg.cem_momentum,
-                       pick=cfg.cem_pick, device=self.device, generator=gen,
-                       prior=self._prior_proposals(b, horizon, init_mean) if cfg.cem_prior else None)
+        return cem_plan(cost_fn, b, horizon, len(cfg.action_low), samples=cfg.cem_samples,
+                        iterations=cfg.cem_iterations, elites=cfg.cem_elites, init_mean=init_mean,
+                        init_std=cfg.cem_init_std, min_std=cfg.cem_min_std, momentum=cfg.cem_momentum,
+                        pick=cfg.cem_pick, device=self.device, generator=gen,
+                        prior=self._prior_proposals(b, horizon, init_mean) if cfg.cem_prior else None)
+
+    @torch.no_grad()
+    def _plan_latent(self, z_hist: Tensor, a_hist: Tensor, z_goal: Tensor, horizon: int,
+                     init_mean: Tensor | None) -> tuple[Tensor, dict]:
+        """CEM for B problems at once; returns normalised plans (B, T, A) and info."""
+        res = self.run_cem(self.planning_cost(z_hist, a_hist, z_goal, horizon), z_hist.shape[0], horizon, init_mean)
         return res.best_actions, {"cem_costs": res.iteration_costs, "final_cost": res.best_cost, "mean": res.mean}
 
     def _prior_proposals(self, b: int, horizon: int, init_mean: Tensor | None) -> Tensor:
