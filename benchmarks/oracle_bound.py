@@ -12,6 +12,8 @@ With `--latent_cost CHECKPOINT` the search scores candidates by that world model
 cost (policy.latent_cost) of their true rendered images instead of the Chamfer distance: CEM with
 perfect dynamics and the model's cost. Set beside the Chamfer oracle and the model, it splits the
 model's gap into what the cost (the encoder and a top-down image) loses and what the dynamics loses.
+`--image_cost` and `--height_cost` score by the true images' RGB or height-map MSE to the goal's:
+what a top-down colour or depth camera can tell with perfect dynamics.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ import platform
 import time
 from pathlib import Path
 
+from deform_dataset.sim import PlasticineSim
 from eval.goals import GoalSet
 from eval.metrics import chamfer_both
 from eval.oracle import OracleArgs, execute_batched, oracle_plan, oracle_sim
@@ -43,23 +46,27 @@ def main() -> None:
                     "rendered candidates (a training run folder or its pretrained_model)")
     ap.add_argument("--image_cost", action="store_true", help="score by the image MSE of the rendered "
                     "candidates to the goal image (224 px, the metric's): what the top-down image alone can tell")
+    ap.add_argument("--height_cost", action="store_true", help="score by the MSE of the renderer's height map "
+                    "(224 px) to the goal's: what a top-down depth camera could tell")
     ap.add_argument("--out", default="outputs/oracle.json")
     a = ap.parse_args()
-    if a.image_cost and a.latent_cost:
-        ap.error("--image_cost and --latent_cost: choose one cost")
+    if sum([a.image_cost, a.height_cost, bool(a.latent_cost)]) > 1:
+        ap.error("--image_cost, --height_cost and --latent_cost: choose one cost")
     policy = latent_policy(a.latent_cost) if a.latent_cost else None
     args = OracleArgs(enabled=True, samples=a.samples, iterations=a.iterations, elites=a.elites, scenes=a.scenes)
     out = Path(a.out)
     results = json.loads(out.read_text()) if out.is_file() else {}
     machine = f"{platform.processor() or platform.machine()}, {a.threads} Taichi thread(s), {args.scenes} scenes"
     results["budget"] = {"samples": a.samples, "iterations": a.iterations, "elites": a.elites, "horizon": a.horizon}
-    results["cost"] = f"latent cost of {a.latent_cost}" if policy else "image_mse" if a.image_cost else "chamfer_l2"
-    sim = None
+    results["cost"] = (f"latent cost of {a.latent_cost}" if policy else "image_mse" if a.image_cost else
+                       "height_mse" if a.height_cost else "chamfer_l2")
+    sim = viewer = None
     for folder in a.goals:
         gs = GoalSet.load(folder)
         if sim is None:
             st = load_settings(goal_set=gs, goals_where=folder, overrides={"sim": {"num_threads": a.threads}})
             sim = oracle_sim(st.sim, st.grip, st.render, args)
+            viewer = PlasticineSim(st.sim, st.grip, st.render) if a.height_cost else None  # renders the goals
         rows = results.setdefault(str(folder), {})
         for g in gs.goals[: a.num]:
             if str(g.index) in rows:
@@ -69,7 +76,8 @@ def main() -> None:
             noop = chamfer_both(sim.particles(), g.particles)["chamfer_l2"]
             t0 = time.perf_counter()
             cost = (latent_batch_cost(policy, g.image_224, st.render.out_size) if policy is not None else
-                    image_batch_cost(g.image_224) if a.image_cost else None)
+                    image_batch_cost(g.image_224) if a.image_cost else
+                    height_batch_cost(goal_height(viewer, g.particles, g.image_224.shape[0])) if a.height_cost else None)
             res = oracle_plan(sim, start, g.particles, a.horizon, args, batch_cost=cost)
             if cost is not None:  # scored by another cost: measure the plan's Chamfer distance
                 plan = [clip_to_workspace(x, sim.grip_cfg) for x in res["actions"]]
@@ -106,6 +114,27 @@ def image_batch_cost(goal_image):
 
     def cost(sim, n: int) -> list[float]:
         return [image_mse(downsample(sim.render(k), goal_image.shape[0]), goal_image) for k in range(n)]
+
+    return cost
+
+
+def height_map(sim, size: int, scene: int = 0):
+    """The renderer's smoothed height map (m) of a scene, downsampled like the images (render() fills it)."""
+    from deform_dataset.render import downsample
+
+    sim.render(scene)
+    return downsample(sim.renderer.smooth.to_numpy(), size)
+
+
+def goal_height(viewer, particles, size: int):
+    viewer.set_particles(particles)
+    return height_map(viewer, size)
+
+
+def height_batch_cost(goal):
+    """batch_cost for oracle_plan: height-map MSE of each scene to the goal's (size as the goal's)."""
+    def cost(sim, n: int) -> list[float]:
+        return [float(((height_map(sim, goal.shape[0], k) - goal) ** 2).mean()) for k in range(n)]
 
     return cost
 
