@@ -238,11 +238,20 @@ def load_policy(ckpt: Path, args: EvalConfig):
     c.cem_pick = c.cem_pick if p.pick is None else p.pick
     if p.prior is not None:
         c.cem_prior = p.prior
-    if c.cem_prior and c.cem_prior_actions is None:
-        c.cem_prior_actions = training_grip_windows(ckpt, c.horizon)
+    if c.cem_prior:
+        c.cem_prior_actions = prior_windows(ckpt, c.cem_prior_actions, p.horizon or c.horizon)
     c.seed = p.seed
     torch.manual_seed(p.seed)
     return policy
+
+
+def prior_windows(ckpt: Path, stored: list | None, horizon: int) -> list:
+    """The prior's grip sequences for planning `horizon` grips: the checkpoint's own, unless it stores
+    none that long (trained without the prior, or planning more grips than it was trained with), then
+    those of its training dataset."""
+    if stored is not None and len(stored[0]) >= horizon:
+        return stored
+    return training_grip_windows(ckpt, horizon)
 
 
 def training_grip_windows(ckpt: Path, horizon: int) -> list:
@@ -255,7 +264,8 @@ def training_grip_windows(ckpt: Path, horizon: int) -> list:
         root, episodes = dataset["root"], dataset.get("episodes")
     except (OSError, ValueError, KeyError, TypeError) as e:
         raise ValueError(f"--plan.prior=true: {path} does not name the training dataset ({e!r}), and the checkpoint "
-                         f"stores no policy.cem_prior_actions: retrain with --policy.cem_prior=true") from None
+                         f"stores no {horizon}-grip policy.cem_prior_actions: retrain with --policy.cem_prior=true "
+                         f"(at --policy.horizon={horizon})") from None
     if root is None or not Path(root).is_dir():
         raise FileNotFoundError(f"--plan.prior=true: the training dataset {root!r} named by {path} is not there "
                                 f"(run deform-eval from the folder it was trained in, or retrain with "

@@ -248,3 +248,12 @@ def test_plan_prior_for_a_checkpoint_reads_the_dataset_its_train_config_names(ti
         training_grip_windows(ckpt, 2)
     (ckpt / "train_config.json").write_text(json.dumps({"dataset": {"root": str(root), "episodes": [0, 2]}}))
     np.testing.assert_allclose(training_grip_windows(ckpt, 2), np.asarray(grip_windows(root, None, 2))[[0, 2]])
+    # a checkpoint's own sequences are kept unless they are shorter than the plan (then the dataset's)
+    from eval.evaluate import prior_windows
+
+    one_grip = [[[0.0, 0.0, 0.05, 0.0]]]
+    assert prior_windows(ckpt, one_grip, 1) is one_grip
+    np.testing.assert_allclose(prior_windows(ckpt, one_grip, 2), training_grip_windows(ckpt, 2))
+    (ckpt / "train_config.json").unlink()
+    with pytest.raises(ValueError, match="stores no 2-grip policy.cem_prior_actions"):
+        prior_windows(ckpt, one_grip, 2)
