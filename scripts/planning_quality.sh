@@ -9,9 +9,11 @@
 #   px196  base at the policy's default input size, 196 px = 14 x 14 patches (the demo size: 112 px, 8 x 8)
 #   d210   base's data + 150 more random episodes (600 grips = 30.8 min: 4x the paper's interaction)
 #   e30, px196e30  base and px196 trained 30 epochs instead of 10 (750 steps), evaluated with the prior
+#   g6px196 px196 on 25 train episodes of 6 grips instead of 50 of 3 (the same 150 grips = 7.7 min)
 #   and, with base's and px196's checkpoints, CEM 64 x 30 (--plan.label=c64x30) and the elite mean
 #   executed instead of the best sample (--plan.pick=mean, label mean); px196 with MPC and at 16 x 5;
-#   the data prior (--plan.prior=true) and the cost through the patch decoder (--plan.cost_space=decoded).
+#   the data prior (--plan.prior=true) and the cost through the patch decoder (--plan.cost_space=decoded);
+#   the 3 seeds planning together (--plan.joint=true); g6px196 planning 6 grips on the ood goals.
 # The models train with the prior off (--policy.cem_prior=false, the default before 2026-12-15) so that
 # every row but the prior's plans as measured; the prior rows turn it on at evaluation.
 # ~4 h of one core per configuration on this 2-core CPU. Results: $OUT/quality.md
@@ -29,6 +31,8 @@ mkdir -p "$OUT"
   --episodes=25 --val_episodes=0 --frames=false $SIM
 [ -f "$OUT/extra150/meta/info.json" ] || $BIN/deform-export --root="$OUT/extra150" --repo_id=local/extra150 --seed=85 \
   --episodes=150 --val_episodes=0 --frames=false --workers=2 $SIM
+[ -f "$OUT/data6g/meta/info.json" ] || $BIN/deform-export --root="$OUT/data6g" --repo_id=local/data6g --episodes=30 \
+  --val_episodes=5 --grips=6 --frames=false --workers=2 $SIM
 [ -f "$OUT/data210/meta/info.json" ] || $BIN/python -c "from eval.collect import append_episodes; \
   append_episodes('$OUT/data60', '$OUT/extra150', '$OUT/data210', {'offline': 'random episodes, seeds 85-234'})"
 [ -f "$OUT/data85/meta/info.json" ] || $BIN/python -c "from eval.collect import append_episodes; \
@@ -58,6 +62,7 @@ for s in 0 1 2; do
   train d210 $s "$OUT/data210"
   train e30 $s "$OUT/data60" --epochs=30
   train px196e30 $s "$OUT/data60" --policy.encoder_input_size=196 --epochs=30
+  train g6px196 $s "$OUT/data6g" --policy.encoder_input_size=196
   [ -f "$OUT/data_r1_s$s/meta/info.json" ] || $BIN/deform-collect --policy.path="$OUT/train/base_s$s" \
     --dataset.root="$OUT/data60" --output_root="$OUT/data_r1_s$s" --goals.num=25
   train dagger $s "$OUT/data_r1_s$s"
@@ -78,6 +83,14 @@ evaluate px196 px196_prior_c64x30 --plan.prior=true --plan.samples=64 --plan.ite
   --plan.label=prior_c64x30
 evaluate e30 e30_prior --plan.prior=true --plan.label=prior  # against base_prior
 evaluate px196e30 px196e30_prior --plan.prior=true --plan.label=prior  # against px196_prior
+evaluate px196 px196_prior_joint --plan.prior=true --plan.joint=true  # one plan scored by the 3 seeds
+evaluate px196e30 px196e30_prior_joint --plan.prior=true --plan.joint=true
+evaluate d210 d210_prior --plan.prior=true --plan.label=prior  # 200 training windows as proposals; against base_prior
+evaluate g6px196 g6px196_prior --plan.prior=true --plan.label=prior  # against px196_prior
+[ -f "$OUT/eval_g6px196_h6/ood/results.json" ] || $BIN/deform-eval \
+  --policy.path="$OUT/train/g6px196_s0,$OUT/train/g6px196_s1,$OUT/train/g6px196_s2" --goals.suite=ood \
+  --goals.path="$OUT/eval_baselines/ood/goals" --baselines=false --update_cards=false \
+  --output_dir="$OUT/eval_g6px196_h6/ood" --plan.prior=true --plan.horizon=6 --plan.label=h6  # 6 grips toward 4-6-grip goals
 # which cost ranks the training data's shapes like the Chamfer distance (no planning; minutes)
 $BIN/python benchmarks/latent_cost_alignment.py "$OUT/data60" "$OUT/eval_baselines/in_horizon/goals" \
   "$OUT/eval_baselines/ood/goals" --checkpoint "$OUT/train/px196_s0" --checkpoint "$OUT/train/base_s0" \
@@ -98,5 +111,5 @@ for suite in in_horizon ood; do
     --threads 2 | tee "$OUT/precision_$suite.md"
 done
 $BIN/python -m eval.quality "$OUT"/eval_baselines/*/results.json \
-  "$OUT"/eval_{base,ms,ctl,dagger,last,px196,d210,base_c64x30,px196_c64x30,base_mean,px196_mpc,px196_c16x5,px196_prior,px196_prior_mpc,base_prior,base_dec,px196_dec,px196_prior_c64x30,e30_prior,px196e30_prior}/*/results.json \
+  "$OUT"/eval_{base,ms,ctl,dagger,last,px196,d210,base_c64x30,px196_c64x30,base_mean,px196_mpc,px196_c16x5,px196_prior,px196_prior_mpc,base_prior,base_dec,px196_dec,px196_prior_c64x30,e30_prior,px196e30_prior,px196_prior_joint,px196e30_prior_joint,d210_prior,g6px196_prior,g6px196_h6}/*/results.json \
   "$OUT/oracle_16x5.json" | tee "$OUT/quality.md"
