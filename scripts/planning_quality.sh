@@ -106,6 +106,8 @@ $BIN/python benchmarks/oracle_bound.py "$G/in_horizon/goals" --num 5 --iteration
   --latent_cost "$OUT/train/px196_s0" --out "$OUT/oracle_latent_px196s0.json"
 $BIN/python benchmarks/oracle_bound.py "$G/in_horizon/goals" --num 5 --iterations 5 --threads 2 --image_cost \
   --out "$OUT/oracle_image.json"  # perfect dynamics, the pixel MSE of the true images
+$BIN/python benchmarks/oracle_bound.py "$G/in_horizon/goals" --num 5 --iterations 5 --threads 2 --height_cost \
+  --out "$OUT/oracle_height.json"  # perfect dynamics, the MSE of the true height maps (a depth camera)
 for suite in in_horizon ood; do
   $BIN/python benchmarks/precision_curve.py "$G/$suite/goals" --num 15 --draws 2 --levels 0.025 0.05 0.1 0.15 0.3 \
     --threads 2 | tee "$OUT/precision_$suite.md"
