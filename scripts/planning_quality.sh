@@ -10,6 +10,7 @@
 #   d210   base's data + 150 more random episodes (600 grips = 30.8 min: 4x the paper's interaction)
 #   e30, px196e30  base and px196 trained 30 epochs instead of 10 (750 steps), evaluated with the prior
 #   g6px196 px196 on 25 train episodes of 6 grips instead of 50 of 3 (the same 150 grips = 7.7 min)
+#   d210px196 px196 on d210's data (30.8 min), evaluated with the prior
 #   and, with base's and px196's checkpoints, CEM 64 x 30 (--plan.label=c64x30) and the elite mean
 #   executed instead of the best sample (--plan.pick=mean, label mean); px196 with MPC and at 16 x 5;
 #   the data prior (--plan.prior=true) and the cost through the patch decoder (--plan.cost_space=decoded);
@@ -63,6 +64,7 @@ for s in 0 1 2; do
   train e30 $s "$OUT/data60" --epochs=30
   train px196e30 $s "$OUT/data60" --policy.encoder_input_size=196 --epochs=30
   train g6px196 $s "$OUT/data6g" --policy.encoder_input_size=196
+  train d210px196 $s "$OUT/data210" --policy.encoder_input_size=196
   [ -f "$OUT/data_r1_s$s/meta/info.json" ] || $BIN/deform-collect --policy.path="$OUT/train/base_s$s" \
     --dataset.root="$OUT/data60" --output_root="$OUT/data_r1_s$s" --goals.num=25
   train dagger $s "$OUT/data_r1_s$s"
@@ -87,6 +89,7 @@ evaluate px196 px196_prior_joint --plan.prior=true --plan.joint=true  # one plan
 evaluate px196e30 px196e30_prior_joint --plan.prior=true --plan.joint=true
 evaluate d210 d210_prior --plan.prior=true --plan.label=prior  # 200 training windows as proposals; against base_prior
 evaluate g6px196 g6px196_prior --plan.prior=true --plan.label=prior  # against px196_prior
+evaluate d210px196 d210px196_prior --plan.prior=true --plan.label=prior  # against px196_prior
 [ -f "$OUT/eval_g6px196_h6/ood/results.json" ] || $BIN/deform-eval \
   --policy.path="$OUT/train/g6px196_s0,$OUT/train/g6px196_s1,$OUT/train/g6px196_s2" --goals.suite=ood \
   --goals.path="$OUT/eval_baselines/ood/goals" --baselines=false --update_cards=false \
@@ -113,5 +116,5 @@ for suite in in_horizon ood; do
     --threads 2 | tee "$OUT/precision_$suite.md"
 done
 $BIN/python -m eval.quality "$OUT"/eval_baselines/*/results.json \
-  "$OUT"/eval_{base,ms,ctl,dagger,last,px196,d210,base_c64x30,px196_c64x30,base_mean,px196_mpc,px196_c16x5,px196_prior,px196_prior_mpc,base_prior,base_dec,px196_dec,px196_prior_c64x30,e30_prior,px196e30_prior,px196_prior_joint,px196e30_prior_joint,d210_prior,g6px196_prior,g6px196_h6}/*/results.json \
+  "$OUT"/eval_{base,ms,ctl,dagger,last,px196,d210,base_c64x30,px196_c64x30,base_mean,px196_mpc,px196_c16x5,px196_prior,px196_prior_mpc,base_prior,base_dec,px196_dec,px196_prior_c64x30,e30_prior,px196e30_prior,px196_prior_joint,px196e30_prior_joint,d210_prior,d210px196_prior,g6px196_prior,g6px196_h6}/*/results.json \
   "$OUT/oracle_16x5.json" | tee "$OUT/quality.md"
