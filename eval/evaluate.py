@@ -407,8 +407,6 @@ class JointPlanner:
 def joint_method(ckpts: list[Path], policies, horizon: int, label: str = "") -> Method:
     from eval.quality import config_name
 
-    if len(policies) < 2:
-        raise ValueError(f"--plan.joint=true needs at least 2 --policy.path checkpoints, got {len(policies)}")
     run = config_name(_run_name(ckpts[0]))  # one configuration's seeds: its name without the seed suffix
     name = f"deform_wm[{policies[0].config.encoder}]+joint" + (f"+{label}" if label else "") + f"@{run}"
     m = policy_method(name, ckpts[0], JointPlanner(policies), horizon)
