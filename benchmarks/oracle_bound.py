@@ -26,6 +26,7 @@ from pathlib import Path
 
 from deform_dataset.sim import PlasticineSim
 from eval.goals import GoalSet
+from latent_cost_alignment import views  # benchmarks/ is the script's folder, so on sys.path
 from eval.metrics import chamfer_both
 from eval.oracle import OracleArgs, execute_batched, oracle_plan, oracle_sim
 from eval.rollout import clip_to_workspace
@@ -77,7 +78,7 @@ def main() -> None:
             t0 = time.perf_counter()
             cost = (latent_batch_cost(policy, g.image_224, st.render.out_size) if policy is not None else
                     image_batch_cost(g.image_224) if a.image_cost else
-                    height_batch_cost(goal_height(viewer, g.particles, g.image_224.shape[0])) if a.height_cost else None)
+                    height_batch_cost(views(viewer, g.particles, g.image_224.shape[0])[1]) if a.height_cost else None)
             res = oracle_plan(sim, start, g.particles, a.horizon, args, batch_cost=cost)
             if cost is not None:  # scored by another cost: measure the plan's Chamfer distance
                 plan = [clip_to_workspace(x, sim.grip_cfg) for x in res["actions"]]
@@ -124,11 +125,6 @@ def height_map(sim, size: int, scene: int = 0):
 
     sim.render(scene)
     return downsample(sim.renderer.smooth.to_numpy(), size)
-
-
-def goal_height(viewer, particles, size: int):
-    viewer.set_particles(particles)
-    return height_map(viewer, size)
 
 
 def height_batch_cost(goal):

@@ -389,23 +389,9 @@ def policy_method(name: str, ckpt: Path, policy, horizon: int) -> Method:
                                       "prior": len(c.cem_prior_actions) if c.cem_prior else 0}})
 
 
-class JointPlanner:
-    """Several checkpoints as one planner with a policy's plan(); the first one's config drives CEM."""
-
-    def __init__(self, policies):
-        from policies.deform_wm.joint_plan import check_members
-
-        check_members(policies)
-        self.policies, self.config = policies, policies[0].config
-
-    def plan(self, current_images, goal_images, horizon=None):
-        from policies.deform_wm.joint_plan import plan_jointly
-
-        return plan_jointly(self.policies, current_images, goal_images, horizon)
-
-
 def joint_method(ckpts: list[Path], policies, horizon: int, label: str = "") -> Method:
     from eval.quality import config_name
+    from policies.deform_wm.joint_plan import JointPlanner
 
     run = config_name(_run_name(ckpts[0]))  # one configuration's seeds: its name without the seed suffix
     name = f"deform_wm[{policies[0].config.encoder}]+joint" + (f"+{label}" if label else "") + f"@{run}"

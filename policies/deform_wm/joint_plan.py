@@ -51,3 +51,15 @@ def plan_jointly(policies, current_images, goal_images, horizon: int | None = No
     actions = lead.unnormalize_actions(res.best_actions).cpu().numpy().astype(np.float32)
     return actions, {"cem_costs": res.iteration_costs.cpu().numpy(), "final_cost": res.best_cost.cpu().numpy(),
                      "plan_time_s": time.perf_counter() - t0}
+
+
+class JointPlanner:
+    """Several policies as one planner with a policy's ``plan()`` and ``config`` (the first one's,
+    which drives CEM), so deform-eval runs it like any checkpoint, open loop or with MPC."""
+
+    def __init__(self, policies):
+        check_members(policies)
+        self.policies, self.config = list(policies), policies[0].config
+
+    def plan(self, current_images, goal_images, horizon: int | None = None) -> tuple[np.ndarray, dict]:
+        return plan_jointly(self.policies, current_images, goal_images, horizon)
