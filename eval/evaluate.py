@@ -180,8 +180,12 @@ def _at_least(flag: str, value, low: int = 1) -> None:
 def check_numeric_flags(args: EvalConfig) -> None:
     """Range checks of the overrides that are not a simulator setting (those: SimConfig.validate)."""
     p = args.plan
-    for name in ("horizon", "samples", "iterations", "elites", "cost_pool"):
+    for name in ("horizon", "samples", "elites", "cost_pool"):
         _at_least(f"--plan.{name}", getattr(p, name))
+    _at_least("--plan.iterations", p.iterations, 0)
+    if p.iterations == 0 and (p.prior is False or p.pick == "mean"):
+        raise ValueError(f"--plan.iterations=0 with --plan.prior={p.prior} --plan.pick={p.pick}: 0 iterations "
+                         f"executes the prior's best-ranked proposal, so it needs the prior and pick=best")
     _at_least("--random.draws", args.random.draws)
     _at_least("--rerun_max_points", args.rerun_max_points)
     _at_least("--goals.num", args.goals.num)
@@ -238,6 +242,7 @@ def load_policy(ckpt: Path, args: EvalConfig):
     c.cem_pick = c.cem_pick if p.pick is None else p.pick
     if p.prior is not None:
         c.cem_prior = p.prior
+    c.check_cem_iterations()  # e.g. --plan.iterations=0 with a checkpoint planning without the prior
     if c.cem_prior:
         c.cem_prior_actions = prior_windows(ckpt, c.cem_prior_actions, p.horizon or c.horizon)
     c.seed = p.seed

@@ -131,6 +131,8 @@ class RolloutRecorder:
     def log_plan(self, root: str, grip_index: int, cem_costs) -> None:
         """The best cost after each CEM iteration of the plan made before grip `grip_index`."""
         costs = np.asarray(cem_costs, np.float64).reshape(-1)
+        if costs.size == 0:  # --plan.iterations=0: the prior's best proposal, no CEM iterations to show
+            return
         # A bar chart on the grip timeline shows the selected grip's curve; the cem_iter column
         # keeps each plan as its own plottable series.
         self.rec.set_time("grip", sequence=grip_index)

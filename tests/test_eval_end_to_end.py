@@ -202,7 +202,8 @@ def test_checkpoint_without_its_simulator_is_refused(tmp_path, artefacts):
 
 @pytest.mark.parametrize("flag, message", [
     ("--plan.samples=0", r"--plan.samples=0: expected >= 1"),  # used to mean "unset" (a falsy `or`)
-    ("--plan.iterations=-1", r"--plan.iterations=-1: expected >= 1"),
+    ("--plan.iterations=-1", r"--plan.iterations=-1: expected >= 0"),
+    ("--plan.iterations=0 --plan.prior=false", r"--plan.iterations=0 with --plan.prior=False .*needs the prior"),
     ("--plan.horizon=0", r"--plan.horizon=0: expected >= 1"),
     ("--random.draws=0", r"--random.draws=0: expected >= 1"),
     ("--plan.pick=last", r"--plan.pick='last': expected one of \('best', 'mean'\)"),
@@ -213,7 +214,7 @@ def test_checkpoint_without_its_simulator_is_refused(tmp_path, artefacts):
 def test_numeric_overrides_are_range_checked(tmp_path, artefacts, flag, message):
     _, goals, _ = artefacts  # baselines only: a checkpoint would refuse the sim flags as contradictions
     with pytest.raises(ValueError, match=message):
-        main([f"--goals.path={goals}", f"--output_dir={tmp_path / 'o'}", flag])
+        main([f"--goals.path={goals}", f"--output_dir={tmp_path / 'o'}", *flag.split()])
     assert not (tmp_path / "o").exists()
 
 

@@ -99,6 +99,29 @@ def test_prior_proposals_are_scored_first_and_start_the_gaussian():
     assert one.best_cost.item() <= cost(near[:, None]).item() + 1e-9
 
 
+def test_zero_iterations_execute_the_best_ranked_proposal():
+    target = torch.tensor([[[0.5, -0.5]], [[-0.3, 0.1]]])  # (B=2, T=1, A=2)
+    calls = []
+
+    def cost(actions):
+        calls.append(actions.shape[1])
+        return (actions - target[:, None]).pow(2).sum(dim=(2, 3))
+
+    prior = torch.rand(2, 6, 1, 2, generator=torch.Generator().manual_seed(1)) * 2 - 1
+    res = cem_plan(cost, 2, 1, 2, samples=4, iterations=0, elites=2, prior=prior)
+    assert calls == [6]  # the proposals are scored once, nothing else
+    best = cost(prior).argmin(dim=1)
+    torch.testing.assert_close(res.best_actions, prior[torch.arange(2), best])
+    torch.testing.assert_close(res.best_cost, cost(prior).min(dim=1).values)
+    assert res.iteration_costs.shape == (2, 0)
+    with pytest.raises(ValueError, match="iterations=0 .* no prior: expected >= 1, or 0 with a prior"):
+        cem_plan(cost, 2, 1, 2, iterations=0)
+    with pytest.raises(ValueError, match="iterations=0 with pick='mean'"):
+        cem_plan(cost, 2, 1, 2, iterations=0, pick="mean", prior=prior)
+    with pytest.raises(ValueError, match=r"policy.cem_iterations=0 \(cem_prior=False"):
+        tiny_config(cem_iterations=0, cem_prior=False)
+
+
 def test_prior_windows_come_from_the_train_split_and_travel_in_the_checkpoint(tiny_grip_dataset, tmp_path):
     import pandas as pd
     from lerobot.datasets import LeRobotDatasetMetadata
@@ -125,6 +148,11 @@ def test_prior_windows_come_from_the_train_split_and_travel_in_the_checkpoint(ti
         assert actions.shape == (2, horizon, 4)
     with pytest.raises(ValueError, match="holds 2-grip sequences"):
         loaded.plan(img, img, horizon=3)
+    loaded.config.cem_iterations = 0  # the plan is a training window, exactly (in dataset units)
+    actions, _ = loaded.plan(img, img[::-1])
+    windows = np.asarray(built.config.cem_prior_actions, np.float32)
+    for a in actions:
+        assert np.abs(windows - np.asarray(a)).max(axis=(1, 2)).min() < 1e-5
     with pytest.raises(ValueError, match="cem_prior_actions is empty"):
         DeformWMPolicy(tiny_config(cem_prior=True)).plan(img, img)
 

@@ -167,6 +167,7 @@ class DeformWMConfig(PreTrainedConfig):
         if self.temporal_anchor not in TEMPORAL_ANCHORS:
             raise ValueError(f"policy.temporal_anchor={self.temporal_anchor!r}: expected one of {TEMPORAL_ANCHORS}")
         self.check_cost_space()
+        self.check_cem_iterations()
         if not 1 <= self.cem_cost_pool <= self.patches_per_side:
             raise ValueError(f"policy.cem_cost_pool={self.cem_cost_pool}: expected 1..{self.patches_per_side} "
                              f"(patches per side)")
@@ -204,6 +205,12 @@ class DeformWMConfig(PreTrainedConfig):
                                  f"horizon={self.horizon}, {len(self.action_low)})")
         if self.camera_view_size is not None and not self.camera_view_size > 0:
             raise ValueError(f"policy.camera_view_size={self.camera_view_size}: expected > 0 m")
+
+    def check_cem_iterations(self) -> None:
+        # 0 iterations: the plan is the prior proposal the model ranks best (no search of its own)
+        if self.cem_iterations < 0 or (self.cem_iterations == 0 and (not self.cem_prior or self.cem_pick != "best")):
+            raise ValueError(f"policy.cem_iterations={self.cem_iterations} (cem_prior={self.cem_prior}, cem_pick="
+                             f"{self.cem_pick!r}): expected >= 1, or 0 with cem_prior=true and cem_pick='best'")
 
     def check_cost_space(self) -> None:
         if self.cem_cost_space not in CEM_COST_SPACES:

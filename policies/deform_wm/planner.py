@@ -38,9 +38,13 @@ def cem_plan(cost_fn, n_problems: int, horizon: int, action_dim: int, *, samples
              prior: torch.Tensor | None = None) -> CEMResult:
     """cost_fn: (B, S, T, A) normalised actions in [-1, 1] -> (B, S) costs (lower is better).
     prior: (B, P, T, A) normalised proposals scored before the first iteration; the Gaussian starts at
-    the best min(elites, P) of them."""
+    the best min(elites, P) of them. iterations=0 with a prior returns its lowest-cost proposal: the
+    model only ranks sequences that were executed in the data, and never proposes one of its own."""
     if pick not in CEM_PICKS:
         raise ValueError(f"pick={pick!r}: expected one of {CEM_PICKS}")
+    if iterations < 0 or (iterations == 0 and (prior is None or pick == "mean")):
+        raise ValueError(f"cem_plan: iterations={iterations} with pick={pick!r} and "
+                         f"{'no' if prior is None else 'a'} prior: expected >= 1, or 0 with a prior and pick='best'")
     shape = (n_problems, horizon, action_dim)
     mean = torch.zeros(shape, device=device) if init_mean is None else init_mean.to(device).clone()
     std = torch.full(shape, float(init_std), device=device)
@@ -75,4 +79,5 @@ def cem_plan(cost_fn, n_problems: int, horizon: int, action_dim: int, *, samples
     if pick == "mean":
         best_actions = mean.clamp(-1.0, 1.0)
         best_cost = cost_fn(best_actions[:, None]).float()[:, 0]
-    return CEMResult(best_actions, best_cost, torch.stack(history, dim=1), mean, std)
+    return CEMResult(best_actions, best_cost, (torch.stack(history, dim=1) if history else best_cost.new_zeros(n_problems, 0)),
+                     mean, std)
