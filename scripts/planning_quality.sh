@@ -11,10 +11,13 @@
 #   e30, px196e30  base and px196 trained 30 epochs instead of 10 (750 steps), evaluated with the prior
 #   g6px196 px196 on 25 train episodes of 6 grips instead of 50 of 3 (the same 150 grips = 7.7 min)
 #   d210px196 px196 on d210's data (30.8 min), evaluated with the prior
+#   d500px196 px196 on d210's data + 290 more random episodes (490 train episodes = 1470 grips = 75.4 min: the issue's 10x
+#             budget), 6 epochs (1470 steps; d210px196: 1000), evaluated with the prior
 #   and, with base's and px196's checkpoints, CEM 64 x 30 (--plan.label=c64x30) and the elite mean
 #   executed instead of the best sample (--plan.pick=mean, label mean); px196 with MPC and at 16 x 5;
 #   the data prior (--plan.prior=true) and the cost through the patch decoder (--plan.cost_space=decoded);
-#   the 3 seeds planning together (--plan.joint=true); g6px196 planning 6 grips on the ood goals.
+#   the 3 seeds planning together (--plan.joint=true); g6px196 planning 6 grips on the ood goals;
+#   retrieval (--plan.iterations=0: the training window the model ranks best, no CEM) for d210px196, d500px196.
 # The models train with the prior off (--policy.cem_prior=false, the default before 2026-12-15) so that
 # every row but the prior's plans as measured; the prior rows turn it on at evaluation.
 # ~4 h of one core per configuration on this 2-core CPU. Results: $OUT/quality.md
@@ -36,6 +39,10 @@ mkdir -p "$OUT"
   --val_episodes=5 --grips=6 --frames=false --workers=2 $SIM
 [ -f "$OUT/data210/meta/info.json" ] || $BIN/python -c "from eval.collect import append_episodes; \
   append_episodes('$OUT/data60', '$OUT/extra150', '$OUT/data210', {'offline': 'random episodes, seeds 85-234'})"
+[ -f "$OUT/extra290/meta/info.json" ] || $BIN/deform-export --root="$OUT/extra290" --repo_id=local/extra290 --seed=235 \
+  --episodes=290 --val_episodes=0 --frames=false --workers=2 $SIM
+[ -f "$OUT/data500/meta/info.json" ] || $BIN/python -c "from eval.collect import append_episodes; \
+  append_episodes('$OUT/data210', '$OUT/extra290', '$OUT/data500', {'offline': 'random episodes, seeds 235-524'})"
 [ -f "$OUT/data85/meta/info.json" ] || $BIN/python -c "from eval.collect import append_episodes; \
   append_episodes('$OUT/data60', '$OUT/extra25', '$OUT/data85', {'offline': 'random episodes, seeds 60-84'})"
 
@@ -65,6 +72,7 @@ for s in 0 1 2; do
   train px196e30 $s "$OUT/data60" --policy.encoder_input_size=196 --epochs=30
   train g6px196 $s "$OUT/data6g" --policy.encoder_input_size=196
   train d210px196 $s "$OUT/data210" --policy.encoder_input_size=196
+  train d500px196 $s "$OUT/data500" --policy.encoder_input_size=196 --epochs=6
   [ -f "$OUT/data_r1_s$s/meta/info.json" ] || $BIN/deform-collect --policy.path="$OUT/train/base_s$s" \
     --dataset.root="$OUT/data60" --output_root="$OUT/data_r1_s$s" --goals.num=25
   train dagger $s "$OUT/data_r1_s$s"
@@ -90,6 +98,10 @@ evaluate px196e30 px196e30_prior_joint --plan.prior=true --plan.joint=true
 evaluate d210 d210_prior --plan.prior=true --plan.label=prior  # 200 training windows as proposals; against base_prior
 evaluate g6px196 g6px196_prior --plan.prior=true --plan.label=prior  # against px196_prior
 evaluate d210px196 d210px196_prior --plan.prior=true --plan.label=prior  # against px196_prior
+evaluate d500px196 d500px196_prior --plan.prior=true --plan.label=prior  # against d210px196_prior
+for name in d210px196 d500px196; do  # no search: execute the training window the model ranks best
+  evaluate $name ${name}_retrieval --plan.prior=true --plan.iterations=0 --plan.label=retrieval
+done
 [ -f "$OUT/eval_g6px196_h6/ood/results.json" ] || $BIN/deform-eval \
   --policy.path="$OUT/train/g6px196_s0,$OUT/train/g6px196_s1,$OUT/train/g6px196_s2" --goals.suite=ood \
   --goals.path="$OUT/eval_baselines/ood/goals" --baselines=false --update_cards=false \
@@ -98,6 +110,10 @@ evaluate d210px196 d210px196_prior --plan.prior=true --plan.label=prior  # again
 $BIN/python benchmarks/latent_cost_alignment.py "$OUT/data60" "$OUT/eval_baselines/in_horizon/goals" \
   "$OUT/eval_baselines/ood/goals" --checkpoint "$OUT/train/px196_s0" --checkpoint "$OUT/train/base_s0" \
   --out "$OUT/cost_alignment.json" | tee "$OUT/cost_alignment.md"
+for data in data210 data500; do  # the retrieval bound: the data's closest recorded shape by the true Chamfer distance
+  $BIN/python benchmarks/latent_cost_alignment.py "$OUT/$data" "$OUT/eval_baselines/in_horizon/goals" \
+    "$OUT/eval_baselines/ood/goals" --out "$OUT/retrieval_$data.json" | tee "$OUT/retrieval_$data.md"
+done
 # The physics oracle (16 x 5 on the first 5 goals of each suite; 16 x 20 on 2 in-horizon goals) and
 # the precision curve: ~4 min per goal at 16 x 5 and ~20 min at 16 x 20 here (2 threads, 16 scenes).
 G=$OUT/eval_baselines
@@ -116,5 +132,5 @@ for suite in in_horizon ood; do
     --threads 2 | tee "$OUT/precision_$suite.md"
 done
 $BIN/python -m eval.quality "$OUT"/eval_baselines/*/results.json \
-  "$OUT"/eval_{base,ms,ctl,dagger,last,px196,d210,base_c64x30,px196_c64x30,base_mean,px196_mpc,px196_c16x5,px196_prior,px196_prior_mpc,base_prior,base_dec,px196_dec,px196_prior_c64x30,e30_prior,px196e30_prior,px196_prior_joint,px196e30_prior_joint,d210_prior,d210px196_prior,g6px196_prior,g6px196_h6}/*/results.json \
+  "$OUT"/eval_{base,ms,ctl,dagger,last,px196,d210,base_c64x30,px196_c64x30,base_mean,px196_mpc,px196_c16x5,px196_prior,px196_prior_mpc,base_prior,base_dec,px196_dec,px196_prior_c64x30,e30_prior,px196e30_prior,px196_prior_joint,px196e30_prior_joint,d210_prior,d210px196_prior,d500px196_prior,d210px196_retrieval,d500px196_retrieval,g6px196_prior,g6px196_h6}/*/results.json \
   "$OUT/oracle_16x5.json" | tee "$OUT/quality.md"
