@@ -99,6 +99,7 @@ evaluate d210 d210_prior --plan.prior=true --plan.label=prior  # 200 training wi
 evaluate g6px196 g6px196_prior --plan.prior=true --plan.label=prior  # against px196_prior
 evaluate d210px196 d210px196_prior --plan.prior=true --plan.label=prior  # against px196_prior
 evaluate d500px196 d500px196_prior --plan.prior=true --plan.label=prior  # against d210px196_prior
+evaluate d500px196 d500px196_joint --plan.prior=true --plan.joint=true  # against d500px196_prior
 for name in d210px196 d500px196; do  # no search: execute the training window the model ranks best
   evaluate $name ${name}_retrieval --plan.prior=true --plan.iterations=0 --plan.label=retrieval
 done
@@ -132,5 +133,5 @@ for suite in in_horizon ood; do
     --threads 2 | tee "$OUT/precision_$suite.md"
 done
 $BIN/python -m eval.quality "$OUT"/eval_baselines/*/results.json \
-  "$OUT"/eval_{base,ms,ctl,dagger,last,px196,d210,base_c64x30,px196_c64x30,base_mean,px196_mpc,px196_c16x5,px196_prior,px196_prior_mpc,base_prior,base_dec,px196_dec,px196_prior_c64x30,e30_prior,px196e30_prior,px196_prior_joint,px196e30_prior_joint,d210_prior,d210px196_prior,d500px196_prior,d210px196_retrieval,d500px196_retrieval,g6px196_prior,g6px196_h6}/*/results.json \
+  "$OUT"/eval_{base,ms,ctl,dagger,last,px196,d210,base_c64x30,px196_c64x30,base_mean,px196_mpc,px196_c16x5,px196_prior,px196_prior_mpc,base_prior,base_dec,px196_dec,px196_prior_c64x30,e30_prior,px196e30_prior,px196_prior_joint,px196e30_prior_joint,d210_prior,d210px196_prior,d500px196_prior,d500px196_joint,d210px196_retrieval,d500px196_retrieval,g6px196_prior,g6px196_h6}/*/results.json \
   "$OUT/oracle_16x5.json" | tee "$OUT/quality.md"
