@@ -26,11 +26,11 @@ from pathlib import Path
 
 from deform_dataset.sim import PlasticineSim
 from eval.goals import GoalSet
-from latent_cost_alignment import views  # benchmarks/ is the script's folder, so on sys.path
 from eval.metrics import chamfer_both
 from eval.oracle import OracleArgs, execute_batched, oracle_plan, oracle_sim
 from eval.rollout import clip_to_workspace
 from eval.settings import load_settings
+from latent_cost_alignment import views  # benchmarks/ is the script's folder, so on sys.path
 
 
 def main() -> None:

@@ -79,5 +79,5 @@ def cem_plan(cost_fn, n_problems: int, horizon: int, action_dim: int, *, samples
     if pick == "mean":
         best_actions = mean.clamp(-1.0, 1.0)
         best_cost = cost_fn(best_actions[:, None]).float()[:, 0]
-    return CEMResult(best_actions, best_cost, (torch.stack(history, dim=1) if history else best_cost.new_zeros(n_problems, 0)),
-                     mean, std)
+    iteration_costs = torch.stack(history, dim=1) if history else best_cost.new_zeros(n_problems, 0)
+    return CEMResult(best_actions, best_cost, iteration_costs, mean, std)
