@@ -1,14 +1,20 @@
 """Is the world model or the search the bottleneck? For each goal, the model's own latent cost
 (policy.latent_cost, the planner's) of: the untouched cube, the goal's true grips, their
 first T, and the plan deform-eval executed. If the true grips do not score clearly better than no-op, CEM
-is optimising a landscape that cannot find the goal, whatever the number of samples.
+is optimising a landscape that cannot find the goal, whatever the number of samples; if the executed
+plan scores lower than the true grips while landing farther away, CEM has already searched past the
+truth in the model's eyes, and a larger search can only exploit the model's error further.
 
-    .venv/bin/python benchmarks/latent_cost_diagnostic.py EVAL_DIR CHECKPOINT_RUN [CHECKPOINT_RUN ...]
+    .venv/bin/python benchmarks/latent_cost_diagnostic.py EVAL_DIR CHECKPOINT_RUN [CHECKPOINT_RUN ...] [--goals DIR]
     e.g. outputs/paper/eval outputs/paper/train/learned_seed0
+
+EVAL_DIR holds deform-eval's results.json; the goals are EVAL_DIR/goals unless --goals names them (a
+run with --goals.path keeps no copy). Per run, the summary line gives the means over goals of true / noop
+and plan / noop, and on how many goals the plan scores below the true grips.
 """
 
+import argparse
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -22,16 +28,25 @@ from policies.deform_wm.modeling_deform_wm import DeformWMPolicy
 
 
 def main() -> None:
-    eval_dir, runs = Path(sys.argv[1]), sys.argv[2:]
-    goals = GoalSet.load(eval_dir / "goals")
-    results = json.loads((eval_dir / "results.json").read_text())
-    st = load_settings(goal_set=goals, goals_where=str(eval_dir / "goals"))  # deform-eval's loader
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("eval_dir", type=Path)
+    ap.add_argument("runs", nargs="+", help="training output dirs (their checkpoints/last is loaded)")
+    ap.add_argument("--goals", type=Path, default=None, help="goal set folder (default: EVAL_DIR/goals)")
+    args = ap.parse_args()
+    goals_dir = args.goals or args.eval_dir / "goals"
+    goals = GoalSet.load(goals_dir)
+    results = json.loads((args.eval_dir / "results.json").read_text())
+    st = load_settings(goal_set=goals, goals_where=str(goals_dir))  # deform-eval's loader
     start = GripExecutor(PlasticineSim(st.sim, st.grip, st.render), st.render.out_size).start().start_image
     print("run, goal: latent cost of  noop | true grips (n) | true first T | executed plan  (CD of the plan)")
-    for run in runs:
+    for run in args.runs:
         policy = DeformWMPolicy.from_pretrained(str(Path(run) / "checkpoints" / "last" / "pretrained_model")).eval()
-        method = next(k for k in results["methods"] if k.endswith("@" + Path(run).name) or k == "deform_wm[learned]")
-        for goal, row in zip(goals.goals, results["methods"][method]["per_goal"]):
+        matches = [k for k in results["methods"] if k.endswith("@" + Path(run).name) or k == "deform_wm[learned]"]
+        if len(matches) != 1:
+            raise SystemExit(f"{args.eval_dir / 'results.json'}: {len(matches)} methods for run {Path(run).name} "
+                             f"({matches or list(results['methods'])}): expected exactly one")
+        rows = []
+        for goal, row in zip(goals.goals, results["methods"][matches[0]]["per_goal"]):
             z_goal = policy.encode(goal.image_224[None])
 
             def cost(actions) -> float:
@@ -40,8 +55,12 @@ def main() -> None:
 
             noop = float(policy.latent_cost(policy.encode(start[None]), z_goal).mean())
             plan = np.asarray(row["actions"], np.float32)
-            print(f"{Path(run).name}, goal {goal.index}: {noop:.3f} | {cost(goal.actions):.3f} ({len(goal.actions)}) | "
-                  f"{cost(goal.actions[:len(plan)]):.3f} | {cost(plan):.3f}  (CD {row['chamfer_l2']:.4f})")
+            rows.append((noop, cost(goal.actions), cost(plan)))
+            print(f"{Path(run).name}, goal {goal.index}: {noop:.3f} | {rows[-1][1]:.3f} ({len(goal.actions)}) | "
+                  f"{cost(goal.actions[:len(plan)]):.3f} | {rows[-1][2]:.3f}  (CD {row['chamfer_l2']:.4f})")
+        noop, true, plan = np.array(rows).T
+        print(f"{Path(run).name}: true / noop {np.mean(true / noop):.3f}, plan / noop {np.mean(plan / noop):.3f}, "
+              f"plan below the true grips on {int((plan < true).sum())}/{len(rows)} goals")
 
 
 if __name__ == "__main__":

@@ -48,8 +48,8 @@ def cluster():
         yield address
     finally:
         head.send_signal(signal.SIGINT)  # `ray start --block` then stops the processes it started
-        try:
-            head.wait(timeout=60)
+        try:  # 1-2 s alone; inside the full suite it has hung until killed (60 s, the earlier timeout)
+            head.wait(timeout=15)
         except subprocess.TimeoutExpired:
             os.killpg(head.pid, signal.SIGKILL)  # our own session: the head and what it started
 
