@@ -13,6 +13,7 @@
 #   d210px196 px196 on d210's data (30.8 min), evaluated with the prior
 #   d500px196 px196 on d210's data + 290 more random episodes (490 train episodes = 1470 grips = 75.4 min: the issue's 10x
 #             budget), 6 epochs (1470 steps; d210px196: 1000), evaluated with the prior
+#   d500px196e10 d500px196 trained 10 epochs (2450 steps) instead of 6
 #   and, with base's and px196's checkpoints, CEM 64 x 30 (--plan.label=c64x30) and the elite mean
 #   executed instead of the best sample (--plan.pick=mean, label mean); px196 with MPC and at 16 x 5;
 #   the data prior (--plan.prior=true) and the cost through the patch decoder (--plan.cost_space=decoded);
@@ -73,6 +74,7 @@ for s in 0 1 2; do
   train g6px196 $s "$OUT/data6g" --policy.encoder_input_size=196
   train d210px196 $s "$OUT/data210" --policy.encoder_input_size=196
   train d500px196 $s "$OUT/data500" --policy.encoder_input_size=196 --epochs=6
+  train d500px196e10 $s "$OUT/data500" --policy.encoder_input_size=196
   [ -f "$OUT/data_r1_s$s/meta/info.json" ] || $BIN/deform-collect --policy.path="$OUT/train/base_s$s" \
     --dataset.root="$OUT/data60" --output_root="$OUT/data_r1_s$s" --goals.num=25
   train dagger $s "$OUT/data_r1_s$s"
@@ -100,6 +102,9 @@ evaluate g6px196 g6px196_prior --plan.prior=true --plan.label=prior  # against p
 evaluate d210px196 d210px196_prior --plan.prior=true --plan.label=prior  # against px196_prior
 evaluate d500px196 d500px196_prior --plan.prior=true --plan.label=prior  # against d210px196_prior
 evaluate d500px196 d500px196_joint --plan.prior=true --plan.joint=true  # against d500px196_prior
+evaluate d500px196e10 d500px196e10_prior --plan.prior=true --plan.label=prior  # against d500px196_prior
+evaluate d500px196 d500px196_prior_c64x30 --plan.prior=true --plan.samples=64 --plan.iterations=30 --plan.elites=16 \
+  --plan.label=prior_c64x30  # against d500px196_prior (session 9 measured its in-horizon suite only)
 for name in d210px196 d500px196; do  # no search: execute the training window the model ranks best
   evaluate $name ${name}_retrieval --plan.prior=true --plan.iterations=0 --plan.label=retrieval
 done
@@ -114,6 +119,14 @@ $BIN/python benchmarks/latent_cost_alignment.py "$OUT/data60" "$OUT/eval_baselin
 for data in data210 data500; do  # the retrieval bound: the data's closest recorded shape by the true Chamfer distance
   $BIN/python benchmarks/latent_cost_alignment.py "$OUT/$data" "$OUT/eval_baselines/in_horizon/goals" \
     "$OUT/eval_baselines/ood/goals" --out "$OUT/retrieval_$data.json" | tee "$OUT/retrieval_$data.md"
+done
+# the model or the search? The model's latent cost of no-op, the goal's true grips and the executed plan
+for pair in px196:px196_prior d210px196:d210px196_prior d500px196:d500px196_prior; do
+  name=${pair%%:*} tag=${pair##*:}
+  for suite in in_horizon ood; do
+    $BIN/python benchmarks/latent_cost_diagnostic.py "$OUT/eval_$tag/$suite" "$OUT/train/${name}_s"{0,1,2} \
+      --goals "$OUT/eval_baselines/$suite/goals" | tee "$OUT/diagnostic_${name}_$suite.md"
+  done
 done
 # The physics oracle (16 x 5 on the first 5 goals of each suite; 16 x 20 on 2 in-horizon goals) and
 # the precision curve: ~4 min per goal at 16 x 5 and ~20 min at 16 x 20 here (2 threads, 16 scenes).
@@ -133,5 +146,5 @@ for suite in in_horizon ood; do
     --threads 2 | tee "$OUT/precision_$suite.md"
 done
 $BIN/python -m eval.quality "$OUT"/eval_baselines/*/results.json \
-  "$OUT"/eval_{base,ms,ctl,dagger,last,px196,d210,base_c64x30,px196_c64x30,base_mean,px196_mpc,px196_c16x5,px196_prior,px196_prior_mpc,base_prior,base_dec,px196_dec,px196_prior_c64x30,e30_prior,px196e30_prior,px196_prior_joint,px196e30_prior_joint,d210_prior,d210px196_prior,d500px196_prior,d500px196_joint,d210px196_retrieval,d500px196_retrieval,g6px196_prior,g6px196_h6}/*/results.json \
+  "$OUT"/eval_{base,ms,ctl,dagger,last,px196,d210,base_c64x30,px196_c64x30,base_mean,px196_mpc,px196_c16x5,px196_prior,px196_prior_mpc,base_prior,base_dec,px196_dec,px196_prior_c64x30,e30_prior,px196e30_prior,px196_prior_joint,px196e30_prior_joint,d210_prior,d210px196_prior,d500px196_prior,d500px196_joint,d500px196e10_prior,d500px196_prior_c64x30,d210px196_retrieval,d500px196_retrieval,g6px196_prior,g6px196_h6}/*/results.json \
   "$OUT/oracle_16x5.json" | tee "$OUT/quality.md"
