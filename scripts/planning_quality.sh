@@ -104,7 +104,7 @@ evaluate d500px196 d500px196_prior --plan.prior=true --plan.label=prior  # again
 evaluate d500px196 d500px196_joint --plan.prior=true --plan.joint=true  # against d500px196_prior
 evaluate d500px196e10 d500px196e10_prior --plan.prior=true --plan.label=prior  # against d500px196_prior
 evaluate d500px196 d500px196_prior_c64x30 --plan.prior=true --plan.samples=64 --plan.iterations=30 --plan.elites=16 \
-  --plan.label=prior_c64x30  # against d500px196_prior (session 9 measured its in-horizon suite only)
+  --plan.label=prior_c64x30  # against d500px196_prior
 for name in d210px196 d500px196; do  # no search: execute the training window the model ranks best
   evaluate $name ${name}_retrieval --plan.prior=true --plan.iterations=0 --plan.label=retrieval
 done
