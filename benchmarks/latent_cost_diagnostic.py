@@ -45,19 +45,21 @@ def main() -> None:
         if len(matches) != 1:
             raise SystemExit(f"{args.eval_dir / 'results.json'}: {len(matches)} methods for run {Path(run).name} "
                              f"({matches or list(results['methods'])}): expected exactly one")
+        z_start = policy.encode(start[None])  # the same start for every goal: encoded once per run
         rows = []
         for goal, row in zip(goals.goals, results["methods"][matches[0]]["per_goal"]):
             z_goal = policy.encode(goal.image_224[None])
 
             def cost(actions) -> float:
-                z = policy.rollout(start[None], torch.tensor(np.asarray(actions, np.float32))[None])
+                z = policy.rollout(z_start, torch.tensor(np.asarray(actions, np.float32))[None])
                 return float(policy.latent_cost(z[:, -1], z_goal).mean())
 
-            noop = float(policy.latent_cost(policy.encode(start[None]), z_goal).mean())
             plan = np.asarray(row["actions"], np.float32)
-            rows.append((noop, cost(goal.actions), cost(plan)))
-            print(f"{Path(run).name}, goal {goal.index}: {noop:.3f} | {rows[-1][1]:.3f} ({len(goal.actions)}) | "
-                  f"{cost(goal.actions[:len(plan)]):.3f} | {rows[-1][2]:.3f}  (CD {row['chamfer_l2']:.4f})")
+            noop, true, planned = float(policy.latent_cost(z_start, z_goal).mean()), cost(goal.actions), cost(plan)
+            first_t = true if len(goal.actions) == len(plan) else cost(goal.actions[:len(plan)])
+            rows.append((noop, true, planned))
+            print(f"{Path(run).name}, goal {goal.index}: {noop:.3f} | {true:.3f} ({len(goal.actions)}) | "
+                  f"{first_t:.3f} | {planned:.3f}  (CD {row['chamfer_l2']:.4f})")
         noop, true, plan = np.array(rows).T
         print(f"{Path(run).name}: true / noop {np.mean(true / noop):.3f}, plan / noop {np.mean(plan / noop):.3f}, "
               f"plan below the true grips on {int((plan < true).sum())}/{len(rows)} goals")
