@@ -121,11 +121,12 @@ for data in data210 data500; do  # the retrieval bound: the data's closest recor
     "$OUT/eval_baselines/ood/goals" --out "$OUT/retrieval_$data.json" | tee "$OUT/retrieval_$data.md"
 done
 # the model or the search? The model's latent cost of no-op, the goal's true grips and the executed plan
-for pair in px196:px196_prior d210px196:d210px196_prior d500px196:d500px196_prior; do
+for pair in px196:px196_prior d210px196:d210px196_prior d500px196:d500px196_prior d500px196:d500px196_prior_c64x30 \
+    d500px196e10:d500px196e10_prior; do  # run:evaluation
   name=${pair%%:*} tag=${pair##*:}
   for suite in in_horizon ood; do
     $BIN/python benchmarks/latent_cost_diagnostic.py "$OUT/eval_$tag/$suite" "$OUT/train/${name}_s"{0,1,2} \
-      --goals "$OUT/eval_baselines/$suite/goals" | tee "$OUT/diagnostic_${name}_$suite.md"
+      --goals "$OUT/eval_baselines/$suite/goals" | tee "$OUT/diagnostic_${tag}_$suite.md"
   done
 done
 # The physics oracle (16 x 5 on the first 5 goals of each suite; 16 x 20 on 2 in-horizon goals) and
