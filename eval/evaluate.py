@@ -98,6 +98,10 @@ class PlanArgs:
     # policy.cem_prior override: CEM first scores the training episodes' grip sequences. A checkpoint
     # trained without it reads them from the dataset its train_config.json names.
     prior: bool | None = None
+    # The prior's grip sequences from this grip-level dataset's train split instead of the checkpoint's
+    # own (needs the prior on): which proposals vs which model, e.g. an augmented dataset's model
+    # planning from its source's windows only.
+    prior_dataset: str | None = None
     # One method planning with all --policy.path checkpoints together (policies/deform_wm/joint_plan.py):
     # each candidate is scored by every model, relative to its cost of the current state.
     joint: bool = False
@@ -183,6 +187,11 @@ def check_numeric_flags(args: EvalConfig) -> None:
     for name in ("horizon", "samples", "elites", "cost_pool"):
         _at_least(f"--plan.{name}", getattr(p, name))
     _at_least("--plan.iterations", p.iterations, 0)
+    if p.prior_dataset is not None and p.prior is False:
+        raise ValueError(f"--plan.prior_dataset={p.prior_dataset} with --plan.prior=false: the dataset's windows "
+                         "are the prior's proposals; turn the prior on or drop --plan.prior_dataset")
+    if p.prior_dataset is not None and not (Path(p.prior_dataset) / "meta" / "info.json").is_file():
+        raise FileNotFoundError(f"--plan.prior_dataset={p.prior_dataset}: no meta/info.json (not a grip-level dataset)")
     if p.iterations == 0 and (p.prior is False or p.pick == "mean"):
         raise ValueError(f"--plan.iterations=0 with --plan.prior={p.prior} --plan.pick={p.pick}: 0 iterations "
                          f"executes the prior's best-ranked proposal, so it needs the prior and pick=best")
@@ -243,8 +252,14 @@ def load_policy(ckpt: Path, args: EvalConfig):
     if p.prior is not None:
         c.cem_prior = p.prior
     c.check_cem_iterations()  # e.g. --plan.iterations=0 with a checkpoint planning without the prior
-    if c.cem_prior:
+    if c.cem_prior and p.prior_dataset is not None:
+        from policies.deform_wm.action_prior import grip_windows
+
+        c.cem_prior_actions = grip_windows(p.prior_dataset, None, p.horizon or c.horizon)
+    elif c.cem_prior:
         c.cem_prior_actions = prior_windows(ckpt, c.cem_prior_actions, p.horizon or c.horizon)
+    elif p.prior_dataset is not None:
+        raise ValueError(f"--plan.prior_dataset={p.prior_dataset}: {ckpt} plans without the prior; add --plan.prior=true")
     c.seed = p.seed
     torch.manual_seed(p.seed)
     return policy

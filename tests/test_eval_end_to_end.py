@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import rerun_cli
 from tests.eval_fixtures import TINY_SIM_FLAGS, make_tiny_checkpoint, shared_goal_set
+from tests.wm_fixtures import tiny_grip_dataset  # noqa: F401 (fixture)
 
 from eval.evaluate import run_cli as main
 
@@ -292,3 +293,27 @@ def test_joint_plan_is_one_method_over_all_checkpoints(artefacts, tmp_path):
     with pytest.raises(ValueError, match="--plan.joint=true needs at least 2"):
         main([f"--policy.path={ckpt}", f"--goals.path={goals}", f"--output_dir={base / 'joint1'}",
               "--plan.joint=true", "--baselines=false", "--update_cards=false"])
+
+
+def test_prior_dataset_replaces_the_checkpoints_proposals(tmp_path, artefacts, tiny_grip_dataset):  # noqa: F811
+    """--plan.prior_dataset: the same checkpoint planning from another dataset's train windows (the
+    control for an augmented dataset's model: which proposals vs which model)."""
+    from eval.evaluate import EvalConfig, load_policy
+    from policies.deform_wm.action_prior import grip_windows
+
+    _, goals, ckpt = artefacts  # plans without the prior, 2 grips
+    root, _ = tiny_grip_dataset
+    args = EvalConfig()
+    args.plan.prior, args.plan.prior_dataset = True, str(root)
+    policy = load_policy(ckpt, args)
+    assert policy.config.cem_prior
+    np.testing.assert_allclose(policy.config.cem_prior_actions, grip_windows(root, None, 2))
+    args.plan.prior = None
+    with pytest.raises(ValueError, match=r"plans without the prior; add --plan.prior=true"):
+        load_policy(ckpt, args)
+    with pytest.raises(ValueError, match=r"--plan.prior_dataset=.* with --plan.prior=false"):
+        main([f"--goals.path={goals}", f"--output_dir={tmp_path / 'o'}", "--plan.prior=false",
+              f"--plan.prior_dataset={root}"])
+    with pytest.raises(FileNotFoundError, match=r"--plan.prior_dataset=.*nowhere: no meta/info.json"):
+        main([f"--goals.path={goals}", f"--output_dir={tmp_path / 'o'}", f"--plan.prior_dataset={tmp_path / 'nowhere'}"])
+    assert not (tmp_path / "o").exists()
