@@ -14,6 +14,8 @@
 #   d500px196 px196 on d210's data + 290 more random episodes (490 train episodes = 1470 grips = 75.4 min: the issue's 10x
 #             budget), 6 epochs (1470 steps; d210px196: 1000), evaluated with the prior
 #   d500px196e10 d500px196 trained 10 epochs (2450 steps) instead of 6
+#   d4px196 px196 on data60 + deform-augment's 7 moved copies of its 50 train episodes (the scene's square
+#           symmetries: 400 train episodes, still 150 simulated grips = 7.7 min), 750 steps (px196e30's)
 #   and, with base's and px196's checkpoints, CEM 64 x 30 (--plan.label=c64x30) and the elite mean
 #   executed instead of the best sample (--plan.pick=mean, label mean); px196 with MPC and at 16 x 5;
 #   the data prior (--plan.prior=true) and the cost through the patch decoder (--plan.cost_space=decoded);
@@ -44,6 +46,7 @@ mkdir -p "$OUT"
   --episodes=290 --val_episodes=0 --frames=false --workers=2 $SIM
 [ -f "$OUT/data500/meta/info.json" ] || $BIN/python -c "from eval.collect import append_episodes; \
   append_episodes('$OUT/data210', '$OUT/extra290', '$OUT/data500', {'offline': 'random episodes, seeds 235-524'})"
+[ -f "$OUT/data60_d4/meta/info.json" ] || $BIN/deform-augment --root="$OUT/data60" --output_root="$OUT/data60_d4"
 [ -f "$OUT/data85/meta/info.json" ] || $BIN/python -c "from eval.collect import append_episodes; \
   append_episodes('$OUT/data60', '$OUT/extra25', '$OUT/data85', {'offline': 'random episodes, seeds 60-84'})"
 
@@ -75,6 +78,7 @@ for s in 0 1 2; do
   train d210px196 $s "$OUT/data210" --policy.encoder_input_size=196
   train d500px196 $s "$OUT/data500" --policy.encoder_input_size=196 --epochs=6
   train d500px196e10 $s "$OUT/data500" --policy.encoder_input_size=196
+  train d4px196 $s "$OUT/data60_d4" --policy.encoder_input_size=196 --epochs=3.75  # 750 steps
   [ -f "$OUT/data_r1_s$s/meta/info.json" ] || $BIN/deform-collect --policy.path="$OUT/train/base_s$s" \
     --dataset.root="$OUT/data60" --output_root="$OUT/data_r1_s$s" --goals.num=25
   train dagger $s "$OUT/data_r1_s$s"
@@ -105,6 +109,9 @@ evaluate d500px196 d500px196_joint --plan.prior=true --plan.joint=true  # agains
 evaluate d500px196e10 d500px196e10_prior --plan.prior=true --plan.label=prior  # against d500px196_prior
 evaluate d500px196 d500px196_prior_c64x30 --plan.prior=true --plan.samples=64 --plan.iterations=30 --plan.elites=16 \
   --plan.label=prior_c64x30  # against d500px196_prior
+evaluate d4px196 d4px196_prior --plan.prior=true --plan.label=prior  # against px196e30_prior (the same 750 steps)
+evaluate d4px196 d4px196p50_prior --plan.prior=true --plan.prior_dataset="$OUT/data60" \
+  --plan.label=prior50  # the same model proposing only the 50 unmoved windows: the model, not the proposals
 for name in d210px196 d500px196; do  # no search: execute the training window the model ranks best
   evaluate $name ${name}_retrieval --plan.prior=true --plan.iterations=0 --plan.label=retrieval
 done
@@ -122,7 +129,7 @@ for data in data210 data500; do  # the retrieval bound: the data's closest recor
 done
 # the model or the search? The model's latent cost of no-op, the goal's true grips and the executed plan
 for pair in px196:px196_prior d210px196:d210px196_prior d500px196:d500px196_prior d500px196:d500px196_prior_c64x30 \
-    d500px196e10:d500px196e10_prior; do  # run:evaluation
+    d500px196e10:d500px196e10_prior px196e30:px196e30_prior d4px196:d4px196_prior; do  # run:evaluation
   name=${pair%%:*} tag=${pair##*:}
   for suite in in_horizon ood; do
     $BIN/python benchmarks/latent_cost_diagnostic.py "$OUT/eval_$tag/$suite" "$OUT/train/${name}_s"{0,1,2} \
@@ -147,5 +154,5 @@ for suite in in_horizon ood; do
     --threads 2 | tee "$OUT/precision_$suite.md"
 done
 $BIN/python -m eval.quality "$OUT"/eval_baselines/*/results.json \
-  "$OUT"/eval_{base,ms,ctl,dagger,last,px196,d210,base_c64x30,px196_c64x30,base_mean,px196_mpc,px196_c16x5,px196_prior,px196_prior_mpc,base_prior,base_dec,px196_dec,px196_prior_c64x30,e30_prior,px196e30_prior,px196_prior_joint,px196e30_prior_joint,d210_prior,d210px196_prior,d500px196_prior,d500px196_joint,d500px196e10_prior,d500px196_prior_c64x30,d210px196_retrieval,d500px196_retrieval,g6px196_prior,g6px196_h6}/*/results.json \
+  "$OUT"/eval_{base,ms,ctl,dagger,last,px196,d210,base_c64x30,px196_c64x30,base_mean,px196_mpc,px196_c16x5,px196_prior,px196_prior_mpc,base_prior,base_dec,px196_dec,px196_prior_c64x30,e30_prior,px196e30_prior,px196_prior_joint,px196e30_prior_joint,d210_prior,d210px196_prior,d500px196_prior,d500px196_joint,d500px196e10_prior,d500px196_prior_c64x30,d4px196_prior,d4px196p50_prior,d210px196_retrieval,d500px196_retrieval,g6px196_prior,g6px196_h6}/*/results.json \
   "$OUT/oracle_16x5.json" | tee "$OUT/quality.md"
