@@ -92,8 +92,9 @@ def render_boundaries(sim, positions: np.ndarray, out_size: int) -> np.ndarray:
 
 def check_symmetric(export_cfg: ExportConfig, where: str) -> None:
     """The moved grips must stay in the workspace and be as likely as the source's under the grip
-    distribution, and the camera must be centred on the cube: otherwise the copies are not data
-    the simulator could have recorded."""
+    distribution (a Gaussian with one std for x and y, clipped to the workspace): otherwise the
+    copies are not data the simulator could have recorded. The MPM domain and the camera are
+    always centred on the cube."""
     g = export_cfg.grip
     if not (tuple(g.x_range) == tuple(g.y_range) and math.isclose(g.x_range[0], -g.x_range[1])):
         raise ValueError(f"{where}: grip.x_range={tuple(g.x_range)} and grip.y_range={tuple(g.y_range)} are not one "
