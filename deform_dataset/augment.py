@@ -83,9 +83,9 @@ def render_boundaries(sim, positions: np.ndarray, out_size: int) -> np.ndarray:
     from deform_dataset.render import downsample
 
     images = []
+    sim.park_fingers()  # they stay parked: only the particles change between frames
     for p in positions:
         sim.set_particles(p)
-        sim.park_fingers()
         images.append(downsample(sim.render(), out_size))
     return np.stack(images)
 
