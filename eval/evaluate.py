@@ -102,6 +102,9 @@ class PlanArgs:
     # own (needs the prior on): which proposals vs which model, e.g. an augmented dataset's model
     # planning from its source's windows only.
     prior_dataset: str | None = None
+    # policy.cem_prior_copies override: also propose derived episodes' windows (deform-augment's copies).
+    # Given, the windows are read again from the dataset (--plan.prior_dataset or the training one).
+    prior_copies: bool | None = None
     # One method planning with all --policy.path checkpoints together (policies/deform_wm/joint_plan.py):
     # each candidate is scored by every model, relative to its cost of the current state.
     joint: bool = False
@@ -190,6 +193,9 @@ def check_numeric_flags(args: EvalConfig) -> None:
     if p.prior_dataset is not None and p.prior is False:
         raise ValueError(f"--plan.prior_dataset={p.prior_dataset} with --plan.prior=false: the dataset's windows "
                          "are the prior's proposals; turn the prior on or drop --plan.prior_dataset")
+    if p.prior_copies is not None and p.prior is False:
+        raise ValueError(f"--plan.prior_copies={p.prior_copies} with --plan.prior=false: it chooses the prior's "
+                         "proposals; turn the prior on or drop --plan.prior_copies")
     if p.prior_dataset is not None and not (Path(p.prior_dataset) / "meta" / "info.json").is_file():
         raise FileNotFoundError(f"--plan.prior_dataset={p.prior_dataset}: no meta/info.json (not a grip-level dataset)")
     if p.iterations == 0 and (p.prior is False or p.pick == "mean"):
@@ -252,29 +258,33 @@ def load_policy(ckpt: Path, args: EvalConfig):
     if p.prior is not None:
         c.cem_prior = p.prior
     c.check_cem_iterations()  # e.g. --plan.iterations=0 with a checkpoint planning without the prior
+    if p.prior_copies is not None:
+        c.cem_prior_copies = p.prior_copies
     if c.cem_prior and p.prior_dataset is not None:
         from policies.deform_wm.action_prior import grip_windows
 
-        c.cem_prior_actions = grip_windows(p.prior_dataset, None, p.horizon or c.horizon)
+        c.cem_prior_actions = grip_windows(p.prior_dataset, None, p.horizon or c.horizon, c.cem_prior_copies)
     elif c.cem_prior:
-        c.cem_prior_actions = prior_windows(ckpt, c.cem_prior_actions, p.horizon or c.horizon)
-    elif p.prior_dataset is not None:
-        raise ValueError(f"--plan.prior_dataset={p.prior_dataset}: {ckpt} plans without the prior; add --plan.prior=true")
+        stored = None if p.prior_copies is not None else c.cem_prior_actions
+        c.cem_prior_actions = prior_windows(ckpt, stored, p.horizon or c.horizon, c.cem_prior_copies)
+    elif p.prior_dataset is not None or p.prior_copies is not None:
+        flag = "--plan.prior_dataset" if p.prior_dataset is not None else "--plan.prior_copies"
+        raise ValueError(f"{flag}: {ckpt} plans without the prior; add --plan.prior=true")
     c.seed = p.seed
     torch.manual_seed(p.seed)
     return policy
 
 
-def prior_windows(ckpt: Path, stored: list | None, horizon: int) -> list:
+def prior_windows(ckpt: Path, stored: list | None, horizon: int, copies: bool = False) -> list:
     """The prior's grip sequences for planning `horizon` grips: the checkpoint's own, unless it stores
     none that long (trained without the prior, or planning more grips than it was trained with), then
     those of its training dataset."""
     if stored is not None and len(stored[0]) >= horizon:
         return stored
-    return training_grip_windows(ckpt, horizon)
+    return training_grip_windows(ckpt, horizon, copies)
 
 
-def training_grip_windows(ckpt: Path, horizon: int) -> list:
+def training_grip_windows(ckpt: Path, horizon: int, copies: bool = False) -> list:
     """The grip sequences of the episodes a checkpoint was trained on (its train_config.json)."""
     from policies.deform_wm.action_prior import grip_windows
 
@@ -290,7 +300,7 @@ def training_grip_windows(ckpt: Path, horizon: int) -> list:
         raise FileNotFoundError(f"--plan.prior=true: the training dataset {root!r} named by {path} is not there "
                                 f"(run deform-eval from the folder it was trained in, or retrain with "
                                 f"--policy.cem_prior=true so the checkpoint keeps the sequences)")
-    return grip_windows(root, episodes, horizon)
+    return grip_windows(root, episodes, horizon, copies)
 
 
 def policy_image_size(policy, ckpt: Path) -> int:

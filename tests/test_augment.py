@@ -88,6 +88,7 @@ def test_deform_augment_writes_the_moved_train_episodes_and_counts_no_interactio
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from deform_dataset.export import SIM_META, episode_file
+    from policies.deform_wm.action_prior import grip_windows
 
     src, _ = tiny_real_export
     out = tmp_path / "d4"
@@ -106,6 +107,13 @@ def test_deform_augment_writes_the_moved_train_episodes_and_counts_no_interactio
     frame = ds[ds.meta.episodes["dataset_from_index"][5]]
     assert np.allclose(frame["action"].numpy(), move_grips(np.load(episode_file(src / "particles", 1))["actions"],
                                                            "rot90")[0], atol=1e-6)
+    # the prior proposes the simulated episodes' windows; the copies' only when asked
+    simulated = np.asarray(grip_windows(src, None, 2))
+    assert simulated.shape == (3, 2, 4) and np.allclose(grip_windows(out, None, 2), simulated)
+    every = np.asarray(grip_windows(out, None, 2, copies=True))
+    assert every.shape == (9, 2, 4) and np.allclose(every[:3], simulated)
+    assert np.allclose(every[3 + 1], move_grips(simulated[1], "rot90"), atol=1e-6)
+    assert np.allclose(every[6 + 2], move_grips(simulated[2], "mirror_x"), atol=1e-6)
 
     with pytest.raises(ValueError, match="already holds augmented copies"):
         augment(AugmentConfig(root=out, output_root=tmp_path / "again"))

@@ -314,6 +314,11 @@ def test_prior_dataset_replaces_the_checkpoints_proposals(tmp_path, artefacts, t
     with pytest.raises(ValueError, match=r"--plan.prior_dataset=.* with --plan.prior=false"):
         main([f"--goals.path={goals}", f"--output_dir={tmp_path / 'o'}", "--plan.prior=false",
               f"--plan.prior_dataset={root}"])
+    with pytest.raises(ValueError, match=r"--plan.prior_copies=True with --plan.prior=false"):
+        main([f"--goals.path={goals}", f"--output_dir={tmp_path / 'o'}", "--plan.prior=false", "--plan.prior_copies=true"])
+    args.plan.prior, args.plan.prior_copies = True, True  # no copies in this dataset: the same windows
+    np.testing.assert_allclose(load_policy(ckpt, args).config.cem_prior_actions, grip_windows(root, None, 2, copies=True))
+    assert load_policy(ckpt, args).config.cem_prior_copies
     with pytest.raises(FileNotFoundError, match=r"--plan.prior_dataset=.*nowhere: no meta/info.json"):
         main([f"--goals.path={goals}", f"--output_dir={tmp_path / 'o'}", f"--plan.prior_dataset={tmp_path / 'nowhere'}"])
     assert not (tmp_path / "o").exists()

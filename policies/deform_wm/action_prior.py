@@ -31,10 +31,23 @@ def split_episodes(root: Path, split: str) -> list[int]:
     return episodes
 
 
-def grip_windows(root: str | Path, episodes: list[int] | None, horizon: int) -> list[list[list[float]]]:
+def derived_episodes(root: Path) -> set[int]:
+    """Episodes that no simulator run produced (deform-augment's moved copies: 0 simulated grips in
+    meta/deform_sim.json's ``collected.grips``)."""
+    path = Path(root) / "meta" / "deform_sim.json"
+    if not path.is_file():
+        return set()
+    grips = (json.loads(path.read_text()).get("collected") or {}).get("grips") or {}
+    return {int(ep) for ep, n in grips.items() if int(n) == 0}
+
+
+def grip_windows(root: str | Path, episodes: list[int] | None, horizon: int,
+                 copies: bool = False) -> list[list[list[float]]]:
     """Every run of `horizon` consecutive grips in the episodes (None: the ``train`` split, or all
     episodes if the dataset has no splits) of a grip-level dataset, whose last frame of each
-    episode repeats its last grip (deform-export's contract) -> (P, horizon, A) nested lists."""
+    episode repeats its last grip (deform-export's contract) -> (P, horizon, A) nested lists.
+    Derived copies (deform-augment) are left out unless `copies`: a turned copy's grips propose
+    the turned shape, which the 8x scoring bought nothing for (policy README, session 11)."""
     import pandas as pd
 
     root = Path(root)
@@ -45,6 +58,9 @@ def grip_windows(root: str | Path, episodes: list[int] | None, horizon: int) -> 
         info = json.loads((root / "meta" / "info.json").read_text())
         episodes = split_episodes(root, "train") if "train" in (info.get("splits") or {}) else None
     df = pd.concat([pd.read_parquet(f, columns=["episode_index", "frame_index", "action"]) for f in files])
+    if not copies:
+        derived = derived_episodes(root)
+        episodes = [e for e in (episodes if episodes is not None else df["episode_index"].unique()) if e not in derived]
     if episodes is not None:
         df = df[df["episode_index"].isin(list(episodes))]
     windows = []

@@ -136,6 +136,9 @@ class DeformWMConfig(PreTrainedConfig):
     # saved before the field existed load with it off. A policy built without a dataset must set it
     # false or pass the sequences (planning refuses an empty prior).
     cem_prior: bool = True
+    # Also propose the windows of derived episodes (deform-augment's moved copies); off: only the
+    # simulated episodes' windows (the same plans at 1/8 of the prior's scoring, policy README).
+    cem_prior_copies: bool = False
     cem_prior_actions: list[list[list[float]]] | None = None
     plan_bf16: bool = True  # bf16 autocast for planning, rollouts and the frozen encoder
     # Rollouts keep each frame's keys and values and compute only the new frame per step (the same

@@ -94,7 +94,7 @@ class DeformWMPolicy(PreTrainedPolicy):
         # The training data's simulator settings; saved beside the weights (deform_sim.json).
         self.simulator_meta = self._adopt_dataset_geometry(config, dataset_meta) if dataset_meta is not None else None
         if config.cem_prior and config.cem_prior_actions is None and getattr(dataset_meta, "root", None) is not None:
-            config.cem_prior_actions = grip_windows(dataset_meta.root, None, config.horizon)
+            config.cem_prior_actions = grip_windows(dataset_meta.root, None, config.horizon, config.cem_prior_copies)
         if config.gripper_frame_actions and config.camera_view_size is None:
             raise ValueError("policy.camera_view_size is not set: build the policy from a deform-export dataset "
                              f"(its {DATASET_SIM_FILE} has the camera geometry) or pass --policy.camera_view_size=M")
