@@ -47,7 +47,7 @@ def grip_windows(root: str | Path, episodes: list[int] | None, horizon: int,
     episodes if the dataset has no splits) of a grip-level dataset, whose last frame of each
     episode repeats its last grip (deform-export's contract) -> (P, horizon, A) nested lists.
     Derived copies (deform-augment) are left out unless `copies`: a turned copy's grips propose
-    the turned shape, which the 8x scoring bought nothing for (policy README, session 11)."""
+    the turned shape, and scoring them all (8x) planned no closer (policy README, session 10)."""
     import pandas as pd
 
     root = Path(root)
