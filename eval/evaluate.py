@@ -190,12 +190,10 @@ def check_numeric_flags(args: EvalConfig) -> None:
     for name in ("horizon", "samples", "elites", "cost_pool"):
         _at_least(f"--plan.{name}", getattr(p, name))
     _at_least("--plan.iterations", p.iterations, 0)
-    if p.prior_dataset is not None and p.prior is False:
-        raise ValueError(f"--plan.prior_dataset={p.prior_dataset} with --plan.prior=false: the dataset's windows "
-                         "are the prior's proposals; turn the prior on or drop --plan.prior_dataset")
-    if p.prior_copies is not None and p.prior is False:
-        raise ValueError(f"--plan.prior_copies={p.prior_copies} with --plan.prior=false: it chooses the prior's "
-                         "proposals; turn the prior on or drop --plan.prior_copies")
+    for flag, value in (("--plan.prior_dataset", p.prior_dataset), ("--plan.prior_copies", p.prior_copies)):
+        if value is not None and p.prior is False:
+            raise ValueError(f"{flag}={value} with --plan.prior=false: it chooses the prior's proposals; turn the "
+                             f"prior on or drop {flag}")
     if p.prior_dataset is not None and not (Path(p.prior_dataset) / "meta" / "info.json").is_file():
         raise FileNotFoundError(f"--plan.prior_dataset={p.prior_dataset}: no meta/info.json (not a grip-level dataset)")
     if p.iterations == 0 and (p.prior is False or p.pick == "mean"):

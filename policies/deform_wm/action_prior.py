@@ -15,6 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .simulator_meta import DATASET_SIM_FILE
+
 
 def split_episodes(root: Path, split: str) -> list[int]:
     """Episode indices of meta/info.json's ``splits[split]`` ("a:b" ranges, comma-separated)."""
@@ -34,7 +36,7 @@ def split_episodes(root: Path, split: str) -> list[int]:
 def derived_episodes(root: Path) -> set[int]:
     """Episodes that no simulator run produced (deform-augment's moved copies: 0 simulated grips in
     meta/deform_sim.json's ``collected.grips``)."""
-    path = Path(root) / "meta" / "deform_sim.json"
+    path = Path(root) / DATASET_SIM_FILE
     if not path.is_file():
         return set()
     grips = (json.loads(path.read_text()).get("collected") or {}).get("grips") or {}
@@ -58,8 +60,8 @@ def grip_windows(root: str | Path, episodes: list[int] | None, horizon: int,
         info = json.loads((root / "meta" / "info.json").read_text())
         episodes = split_episodes(root, "train") if "train" in (info.get("splits") or {}) else None
     df = pd.concat([pd.read_parquet(f, columns=["episode_index", "frame_index", "action"]) for f in files])
-    if not copies:
-        derived = derived_episodes(root)
+    derived = set() if copies else derived_episodes(root)
+    if derived:
         episodes = [e for e in (episodes if episodes is not None else df["episode_index"].unique()) if e not in derived]
     if episodes is not None:
         df = df[df["episode_index"].isin(list(episodes))]
