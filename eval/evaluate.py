@@ -42,8 +42,8 @@ from eval import report
 from eval.cards import update_model_card
 from eval.executors import make_executor
 from eval.goals import GOAL_DEFAULTS, SUITE_NAMES, GoalSet, action_array, goal_suite, make_goal_set, plain_dict
-from eval.oracle import OracleArgs, oracle_plan, oracle_sim
 from eval.metrics import SHAPE_METRICS
+from eval.oracle import OracleArgs, oracle_plan, oracle_sim
 from eval.rollout import GripExecutor, Rollout, score
 from eval.settings import GripOverrides, RenderOverrides, SimOverrides, SimSettings, given, load_settings
 from policies import cli

@@ -16,7 +16,8 @@
 #   d500px196e10 d500px196 trained 10 epochs (2450 steps) instead of 6
 #   d4px196 px196 on data60 + deform-augment's 7 moved copies of its 50 train episodes (the scene's square
 #           symmetries: 400 train episodes, still 150 simulated grips = 7.7 min), 750 steps (px196e30's);
-#           d4px196st1500 the same, 1500 steps, evaluated with the 50 unmoved windows as proposals
+#           d4px196st1500, d4px196st3000 the same, 1500 and 3000 steps, evaluated with the 50 unmoved windows as
+#           proposals
 #   d4ms    d4px196 with --policy.multistep_weight=1 (the 3-grip open-loop loss), 750 steps, the 50 unmoved proposals;
 #           and d4px196 with MPC (--mpc=true), the 50 unmoved proposals
 #   and, with base's and px196's checkpoints, CEM 64 x 30 (--plan.label=c64x30) and the elite mean
@@ -83,6 +84,7 @@ for s in 0 1 2; do
   train d500px196e10 $s "$OUT/data500" --policy.encoder_input_size=196
   train d4px196 $s "$OUT/data60_d4" --policy.encoder_input_size=196 --epochs=3.75  # 750 steps
   train d4px196st1500 $s "$OUT/data60_d4" --policy.encoder_input_size=196 --epochs=7.5 --save_freq=500
+  train d4px196st3000 $s "$OUT/data60_d4" --policy.encoder_input_size=196 --epochs=15 --save_freq=1000
   train d4ms $s "$OUT/data60_d4" --policy.encoder_input_size=196 --epochs=3.75 --policy.multistep_weight=1.0
   [ -f "$OUT/data_r1_s$s/meta/info.json" ] || $BIN/deform-collect --policy.path="$OUT/train/base_s$s" \
     --dataset.root="$OUT/data60" --output_root="$OUT/data_r1_s$s" --goals.num=25
@@ -119,6 +121,8 @@ evaluate d4px196 d4px196p50_prior --plan.prior=true --plan.prior_dataset="$OUT/d
   --plan.label=prior50  # the same model proposing only the 50 unmoved windows: the model, not the proposals
 evaluate d4px196st1500 d4px196st1500_prior --plan.prior=true --plan.prior_dataset="$OUT/data60" \
   --plan.label=prior50  # against d4px196p50_prior
+evaluate d4px196st3000 d4px196st3000_prior --plan.prior=true --plan.prior_dataset="$OUT/data60" \
+  --plan.label=prior50  # against d4px196st1500_prior and d4px196p50_prior
 evaluate d4px196 d4px196p50_mpc --plan.prior=true --plan.prior_dataset="$OUT/data60" --mpc=true \
   --plan.label=prior50_mpc  # against d4px196p50_prior
 evaluate d4ms d4ms_prior --plan.prior=true --plan.prior_dataset="$OUT/data60" \
@@ -140,7 +144,8 @@ for data in data210 data500; do  # the retrieval bound: the data's closest recor
 done
 # the model or the search? The model's latent cost of no-op, the goal's true grips and the executed plan
 for pair in px196:px196_prior d210px196:d210px196_prior d500px196:d500px196_prior d500px196:d500px196_prior_c64x30 \
-    d500px196e10:d500px196e10_prior px196e30:px196e30_prior d4px196:d4px196_prior; do  # run:evaluation
+    d500px196e10:d500px196e10_prior px196e30:px196e30_prior d4px196:d4px196_prior \
+    d4px196st3000:d4px196st3000_prior; do  # run:evaluation
   name=${pair%%:*} tag=${pair##*:}
   for suite in in_horizon ood; do
     $BIN/python benchmarks/latent_cost_diagnostic.py "$OUT/eval_$tag/$suite" "$OUT/train/${name}_s"{0,1,2} \
@@ -165,5 +170,5 @@ for suite in in_horizon ood; do
     --threads 2 | tee "$OUT/precision_$suite.md"
 done
 $BIN/python -m eval.quality "$OUT"/eval_baselines/*/results.json \
-  "$OUT"/eval_{base,ms,ctl,dagger,last,px196,d210,base_c64x30,px196_c64x30,base_mean,px196_mpc,px196_c16x5,px196_prior,px196_prior_mpc,base_prior,base_dec,px196_dec,px196_prior_c64x30,e30_prior,px196e30_prior,px196_prior_joint,px196e30_prior_joint,d210_prior,d210px196_prior,d500px196_prior,d500px196_joint,d500px196e10_prior,d500px196_prior_c64x30,d4px196_prior,d4px196p50_prior,d4px196st1500_prior,d4ms_prior,d4px196p50_mpc,d210px196_retrieval,d500px196_retrieval,g6px196_prior,g6px196_h6}/*/results.json \
+  "$OUT"/eval_{base,ms,ctl,dagger,last,px196,d210,base_c64x30,px196_c64x30,base_mean,px196_mpc,px196_c16x5,px196_prior,px196_prior_mpc,base_prior,base_dec,px196_dec,px196_prior_c64x30,e30_prior,px196e30_prior,px196_prior_joint,px196e30_prior_joint,d210_prior,d210px196_prior,d500px196_prior,d500px196_joint,d500px196e10_prior,d500px196_prior_c64x30,d4px196_prior,d4px196p50_prior,d4px196st1500_prior,d4px196st3000_prior,d4ms_prior,d4px196p50_mpc,d210px196_retrieval,d500px196_retrieval,g6px196_prior,g6px196_h6}/*/results.json \
   "$OUT/oracle_16x5.json" | tee "$OUT/quality.md"
