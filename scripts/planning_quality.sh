@@ -17,9 +17,8 @@
 #   d4px196 px196 on data60 + deform-augment's 7 moved copies of its 50 train episodes (the scene's square
 #           symmetries: 400 train episodes, still 150 simulated grips = 7.7 min), 750 steps (px196e30's);
 #           d4px196st1500, d4px196st3000 the same, 1500 and 3000 steps, evaluated with the 50 unmoved windows as
-#           proposals
-#   d4ms    d4px196 with --policy.multistep_weight=1 (the 3-grip open-loop loss), 750 steps, the 50 unmoved proposals;
-#           and d4px196 with MPC (--mpc=true), the 50 unmoved proposals
+#           proposals; d4px196 also with MPC (--mpc=true), the 50 unmoved proposals
+#   d4ms    d4px196 with --policy.multistep_weight=1 (the 3-grip open-loop loss), 750 steps, the 50 unmoved proposals
 #   and, with base's and px196's checkpoints, CEM 64 x 30 (--plan.label=c64x30) and the elite mean
 #   executed instead of the best sample (--plan.pick=mean, label mean); px196 with MPC and at 16 x 5;
 #   the data prior (--plan.prior=true) and the cost through the patch decoder (--plan.cost_space=decoded);
