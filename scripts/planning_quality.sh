@@ -19,6 +19,8 @@
 #           d4px196st1500, d4px196st3000 the same, 1500 and 3000 steps, evaluated with the 50 unmoved windows as
 #           proposals; d4px196 also with MPC (--mpc=true), the 50 unmoved proposals
 #   d4ms    d4px196 with --policy.multistep_weight=1 (the 3-grip open-loop loss), 750 steps, the 50 unmoved proposals
+#   d4w384  d4px196 with the dynamics twice as wide (width 384, 6 heads, MLP 1536: the paper's width, depth 3),
+#           750 steps; d4w384st1500 the same, 1500 steps; both with the 50 unmoved proposals
 #   and, with base's and px196's checkpoints, CEM 64 x 30 (--plan.label=c64x30) and the elite mean
 #   executed instead of the best sample (--plan.pick=mean, label mean); px196 with MPC and at 16 x 5;
 #   the data prior (--plan.prior=true) and the cost through the patch decoder (--plan.cost_space=decoded);
@@ -34,6 +36,7 @@ OUT=${QUALITY_OUT:-outputs/planning_quality}
 BIN=.venv/bin
 SIM="--sim.n_particles=3000 --sim.grid_size=48"
 MODEL="--policy.depth=3 --policy.width=192 --policy.n_heads=3 --policy.mlp_dim=768 --policy.encoder_input_size=112 --policy.cem_prior=false"
+WIDE="--policy.width=384 --policy.n_heads=6 --policy.mlp_dim=1536"  # d4w384: the paper's width at depth 3
 mkdir -p "$OUT"
 [ -f "$OUT/data60/meta/info.json" ] || $BIN/deform-export --root="$OUT/data60" --repo_id=local/data60 --episodes=60 \
   --val_episodes=10 --workers=2 $SIM
@@ -85,6 +88,8 @@ for s in 0 1 2; do
   train d4px196st1500 $s "$OUT/data60_d4" --policy.encoder_input_size=196 --epochs=7.5 --save_freq=500
   train d4px196st3000 $s "$OUT/data60_d4" --policy.encoder_input_size=196 --epochs=15 --save_freq=1000
   train d4ms $s "$OUT/data60_d4" --policy.encoder_input_size=196 --epochs=3.75 --policy.multistep_weight=1.0
+  train d4w384 $s "$OUT/data60_d4" --policy.encoder_input_size=196 --epochs=3.75 $WIDE
+  train d4w384st1500 $s "$OUT/data60_d4" --policy.encoder_input_size=196 --epochs=7.5 --save_freq=500 $WIDE
   [ -f "$OUT/data_r1_s$s/meta/info.json" ] || $BIN/deform-collect --policy.path="$OUT/train/base_s$s" \
     --dataset.root="$OUT/data60" --output_root="$OUT/data_r1_s$s" --goals.num=25
   train dagger $s "$OUT/data_r1_s$s"
@@ -126,6 +131,10 @@ evaluate d4px196 d4px196p50_mpc --plan.prior=true --plan.prior_dataset="$OUT/dat
   --plan.label=prior50_mpc  # against d4px196p50_prior
 evaluate d4ms d4ms_prior --plan.prior=true --plan.prior_dataset="$OUT/data60" \
   --plan.label=ms_prior50  # against d4px196p50_prior
+evaluate d4w384 d4w384_prior --plan.prior=true --plan.prior_dataset="$OUT/data60" \
+  --plan.label=prior50  # against d4px196p50_prior (the same 750 steps)
+evaluate d4w384st1500 d4w384st1500_prior --plan.prior=true --plan.prior_dataset="$OUT/data60" \
+  --plan.label=prior50  # against d4w384_prior and d4px196st1500_prior
 for name in d210px196 d500px196; do  # no search: execute the training window the model ranks best
   evaluate $name ${name}_retrieval --plan.prior=true --plan.iterations=0 --plan.label=retrieval
 done
@@ -169,5 +178,5 @@ for suite in in_horizon ood; do
     --threads 2 | tee "$OUT/precision_$suite.md"
 done
 $BIN/python -m eval.quality "$OUT"/eval_baselines/*/results.json \
-  "$OUT"/eval_{base,ms,ctl,dagger,last,px196,d210,base_c64x30,px196_c64x30,base_mean,px196_mpc,px196_c16x5,px196_prior,px196_prior_mpc,base_prior,base_dec,px196_dec,px196_prior_c64x30,e30_prior,px196e30_prior,px196_prior_joint,px196e30_prior_joint,d210_prior,d210px196_prior,d500px196_prior,d500px196_joint,d500px196e10_prior,d500px196_prior_c64x30,d4px196_prior,d4px196p50_prior,d4px196st1500_prior,d4px196st3000_prior,d4ms_prior,d4px196p50_mpc,d210px196_retrieval,d500px196_retrieval,g6px196_prior,g6px196_h6}/*/results.json \
+  "$OUT"/eval_{base,ms,ctl,dagger,last,px196,d210,base_c64x30,px196_c64x30,base_mean,px196_mpc,px196_c16x5,px196_prior,px196_prior_mpc,base_prior,base_dec,px196_dec,px196_prior_c64x30,e30_prior,px196e30_prior,px196_prior_joint,px196e30_prior_joint,d210_prior,d210px196_prior,d500px196_prior,d500px196_joint,d500px196e10_prior,d500px196_prior_c64x30,d4px196_prior,d4px196p50_prior,d4px196st1500_prior,d4px196st3000_prior,d4ms_prior,d4w384_prior,d4w384st1500_prior,d4px196p50_mpc,d210px196_retrieval,d500px196_retrieval,g6px196_prior,g6px196_h6}/*/results.json \
   "$OUT/oracle_16x5.json" | tee "$OUT/quality.md"
