@@ -153,7 +153,7 @@ done
 # the model or the search? The model's latent cost of no-op, the goal's true grips and the executed plan
 for pair in px196:px196_prior d210px196:d210px196_prior d500px196:d500px196_prior d500px196:d500px196_prior_c64x30 \
     d500px196e10:d500px196e10_prior px196e30:px196e30_prior d4px196:d4px196_prior \
-    d4px196st3000:d4px196st3000_prior; do  # run:evaluation
+    d4px196st3000:d4px196st3000_prior d4w384:d4w384_prior d4w384st1500:d4w384st1500_prior; do  # run:evaluation
   name=${pair%%:*} tag=${pair##*:}
   for suite in in_horizon ood; do
     $BIN/python benchmarks/latent_cost_diagnostic.py "$OUT/eval_$tag/$suite" "$OUT/train/${name}_s"{0,1,2} \
