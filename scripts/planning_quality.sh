@@ -36,6 +36,7 @@ OUT=${QUALITY_OUT:-outputs/planning_quality}
 BIN=.venv/bin
 SIM="--sim.n_particles=3000 --sim.grid_size=48"
 MODEL="--policy.depth=3 --policy.width=192 --policy.n_heads=3 --policy.mlp_dim=768 --policy.encoder_input_size=112 --policy.cem_prior=false"
+P50="--plan.prior=true --plan.prior_dataset=$OUT/data60"  # propose the 50 unmoved windows (d4 rows)
 WIDE="--policy.width=384 --policy.n_heads=6 --policy.mlp_dim=1536"  # d4w384: the paper's width at depth 3
 mkdir -p "$OUT"
 [ -f "$OUT/data60/meta/info.json" ] || $BIN/deform-export --root="$OUT/data60" --repo_id=local/data60 --episodes=60 \
@@ -121,20 +122,14 @@ evaluate d500px196e10 d500px196e10_prior --plan.prior=true --plan.label=prior  #
 evaluate d500px196 d500px196_prior_c64x30 --plan.prior=true --plan.samples=64 --plan.iterations=30 --plan.elites=16 \
   --plan.label=prior_c64x30  # against d500px196_prior
 evaluate d4px196 d4px196_prior --plan.prior=true --plan.label=prior  # against px196e30_prior (the same 750 steps)
-evaluate d4px196 d4px196p50_prior --plan.prior=true --plan.prior_dataset="$OUT/data60" \
+evaluate d4px196 d4px196p50_prior $P50 \
   --plan.label=prior50  # the same model proposing only the 50 unmoved windows: the model, not the proposals
-evaluate d4px196st1500 d4px196st1500_prior --plan.prior=true --plan.prior_dataset="$OUT/data60" \
-  --plan.label=prior50  # against d4px196p50_prior
-evaluate d4px196st3000 d4px196st3000_prior --plan.prior=true --plan.prior_dataset="$OUT/data60" \
-  --plan.label=prior50  # against d4px196st1500_prior and d4px196p50_prior
-evaluate d4px196 d4px196p50_mpc --plan.prior=true --plan.prior_dataset="$OUT/data60" --mpc=true \
-  --plan.label=prior50_mpc  # against d4px196p50_prior
-evaluate d4ms d4ms_prior --plan.prior=true --plan.prior_dataset="$OUT/data60" \
-  --plan.label=ms_prior50  # against d4px196p50_prior
-evaluate d4w384 d4w384_prior --plan.prior=true --plan.prior_dataset="$OUT/data60" \
-  --plan.label=prior50  # against d4px196p50_prior (the same 750 steps)
-evaluate d4w384st1500 d4w384st1500_prior --plan.prior=true --plan.prior_dataset="$OUT/data60" \
-  --plan.label=prior50  # against d4w384_prior and d4px196st1500_prior
+evaluate d4px196st1500 d4px196st1500_prior $P50 --plan.label=prior50  # against d4px196p50_prior
+evaluate d4px196st3000 d4px196st3000_prior $P50 --plan.label=prior50  # against d4px196st1500_prior and d4px196p50_prior
+evaluate d4px196 d4px196p50_mpc $P50 --mpc=true --plan.label=prior50_mpc  # against d4px196p50_prior
+evaluate d4ms d4ms_prior $P50 --plan.label=ms_prior50  # against d4px196p50_prior
+evaluate d4w384 d4w384_prior $P50 --plan.label=prior50  # against d4px196p50_prior (the same 750 steps)
+evaluate d4w384st1500 d4w384st1500_prior $P50 --plan.label=prior50  # against d4w384_prior and d4px196st1500_prior
 for name in d210px196 d500px196; do  # no search: execute the training window the model ranks best
   evaluate $name ${name}_retrieval --plan.prior=true --plan.iterations=0 --plan.label=retrieval
 done
