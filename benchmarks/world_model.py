@@ -1,11 +1,12 @@
 """Throughput of the deform_wm world model at the paper's size on this machine.
 
-Prints: a large matmul's GFLOP/s (fp32, bf16) as the ceiling; the train-step time at
+Prints: a large matmul's GFLOP/s (fp32, bf16) as the ceiling, and whether this CPU computes bf16
+natively (AMX / AVX512-BF16) or emulates it (then bf16 is timed over less and extrapolated); the train-step time at
 batch 8 over 3 x 196 tokens, 6 layers x 384 (fp32 vs bf16 autocast); one CEM plan
 (16 samples x 20 iterations, T = 3) fp32 vs bf16, all samples batched vs one sample per
 forward (slow variants are timed over fewer iterations and extrapolated, marked "~"); and
 several goals planned in one call; and the plan with the key/value cache against the full recompute,
-in the same run. Achieved GFLOP/s use analytic FLOP counts (2 x MACs).
+in the same run; these last two in the default precision (bf16 where native, else fp32). Achieved GFLOP/s use analytic FLOP counts (2 x MACs).
 
     .venv/bin/python benchmarks/world_model.py            # full
     .venv/bin/python benchmarks/world_model.py --quick    # fewer repeats
@@ -30,6 +31,7 @@ from deform_dataset.config import RenderConfig  # noqa: E402
 
 from policies.deform_wm.configuration_deform_wm import DeformWMConfig  # noqa: E402
 from policies.deform_wm.modeling_deform_wm import DeformWMPolicy  # noqa: E402
+from policies.deform_wm.precision import native_bf16  # noqa: E402
 
 
 def matmul_gflops(dtype: torch.dtype, n: int = 2048, reps: int = 5) -> float:
@@ -57,7 +59,7 @@ def make_policy(**kw) -> DeformWMPolicy:
     return DeformWMPolicy(cfg)
 
 
-def train_step_time(bf16: bool, reps: int) -> float:
+def train_step_time(bf16: bool | None, reps: int) -> float:
     policy = make_policy(train_bf16=bf16)
     policy.train()
     opt = torch.optim.AdamW(policy.get_optim_params(), lr=1e-4)
@@ -76,11 +78,13 @@ def train_step_time(bf16: bool, reps: int) -> float:
     return min(times[1:])
 
 
-def plan_time(bf16: bool, micro: int, iterations: int, goals: int = 1, kv_cache: bool = False) -> tuple[float, float]:
+def plan_time(bf16: bool | None, micro: int, iterations: int, goals: int = 1, kv_cache: bool = False) -> tuple[float, float]:
     policy = make_policy(plan_bf16=bf16, plan_microbatch=micro, cem_iterations=iterations, horizon=3, seed=0,
                          plan_kv_cache=kv_cache)
     cur, goal = torch.rand(goals, 3, 224, 224), torch.rand(goals, 3, 224, 224)
+    policy.config.cem_iterations = 1
     policy.plan(cur[:1], goal[:1])  # warm-up (one-time allocations)
+    policy.config.cem_iterations = iterations
     best = float("inf")
     for _ in range(REPEATS):  # min over repeats: the box is shared, contention only adds time
         t = time.perf_counter()
@@ -106,26 +110,36 @@ def main():
     REPEATS = 1 if args.quick else args.repeats
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; model: {cfg.n_history} x {cfg.n_patches} tokens, "
           f"{cfg.depth} layers x {cfg.width}, {cfg.n_heads} heads, MLP {cfg.mlp_dim}")
-    f32, bf = matmul_gflops(torch.float32), matmul_gflops(torch.bfloat16)
-    print(f"matmul 2048^3: fp32 {f32:.0f} GFLOP/s, bf16 {bf:.0f} GFLOP/s; load average {os.getloadavg()[0]:.1f}", flush=True)
+    native, unit = native_bf16("cpu")
+    f32, bf = matmul_gflops(torch.float32), matmul_gflops(torch.bfloat16, reps=5 if native else 1)
+    print(f"matmul 2048^3: fp32 {f32:.0f} GFLOP/s, bf16 {bf:.1f} GFLOP/s; load average {os.getloadavg()[0]:.1f}", flush=True)
+    # Emulated bf16 (no AMX / AVX512-BF16) is 10-18x slower than fp32: timed once, over 1 CEM iteration.
+    auto = "bf16" if native else "fp32"
+    print(f"bf16 {'native' if native else 'emulated'}: {unit}; the default (plan_bf16 / train_bf16 unset) "
+          f"computes in {auto}", flush=True)
 
     T, S, iters = 3, cfg.cem_samples, cfg.cem_iterations
     plan_flops = S * iters * sum(dynamics_flops(cfg, min(k + 1, cfg.n_history)) for k in range(T))
     if args.kv_cache_only:
-        return kv_cache_comparison(cfg, plan_flops)
+        return kv_cache_comparison(cfg, plan_flops, auto)
     fwd = dynamics_flops(cfg, cfg.n_history)
     step_flops = 3 * fwd * 8  # forward + backward ~ 3x forward, batch 8 (encoder is negligible)
     for bf16 in (False, True):
-        t = train_step_time(bf16, reps)
-        print(f"train step, batch 8, {'bf16' if bf16 else 'fp32'}: {t:.2f} s  ({step_flops / t / 1e9:.0f} GFLOP/s)"
-              f"  -> 10 epochs x 25 steps (50 episodes x 4 frames): {250 * t / 60:.1f} min compute")
+        t = train_step_time(bf16, reps if native or not bf16 else 1)
+        print(f"train step, batch 8, {'bf16' if bf16 else 'fp32'}{'' if native or not bf16 else ' (emulated)'}: "
+              f"{t:.2f} s  ({step_flops / t / 1e9:.0f} GFLOP/s)"
+              f"  -> 10 epochs x 25 steps (50 episodes x 4 frames): {250 * t / 60:.1f} min compute", flush=True)
 
     # A plan from one frame: rollout step k sees k+1 real frames (padding is skipped).
     print(f"CEM plan {S} x {iters}, T={T}: {plan_flops / 1e12:.2f} TFLOP")
     for bf16 in (True, False):
         for micro, label in ((64, "batched"), (1, "one sample at a time")):
-            slow = micro == 1 or not bf16
-            it = (1 if micro == 1 and not bf16 else 2 if args.quick else 4) if slow else iters
+            if bf16 and not native and micro == 1:
+                print(f"  bf16 {label:22s}: skipped (emulated)", flush=True)
+                continue
+            fast = bf16 == native  # the precision this CPU computes fastest
+            slow = micro == 1 or not fast
+            it = (1 if micro == 1 and not fast or (bf16 and not native) else 2 if args.quick else 4) if slow else iters
             t, ran = plan_time(bf16, micro, it)
             full = t * iters / ran
             mark = "~" if ran != iters else " "
@@ -134,24 +148,24 @@ def main():
                   flush=True)
     goals, it = 4, 2 if args.quick else 5
     for micro in (16, 32, 64):
-        t, ran = plan_time(True, micro, it, goals=goals)
+        t, ran = plan_time(None, micro, it, goals=goals)
         full = t * iters / ran
-        print(f"  bf16, {goals} goals in one call, micro-batch {micro:2d}: ~{full:6.1f} s ({full / goals:.1f} s per goal, "
+        print(f"  {auto}, {goals} goals in one call, micro-batch {micro:2d}: ~{full:6.1f} s ({full / goals:.1f} s per goal, "
               f"{goals * plan_flops / full / 1e9:.0f} GFLOP/s)  [timed {ran} iterations]", flush=True)
 
-    kv_cache_comparison(cfg, plan_flops)
+    kv_cache_comparison(cfg, plan_flops, auto)
 
 
-def kv_cache_comparison(cfg: DeformWMConfig, plan_flops: float) -> None:
+def kv_cache_comparison(cfg: DeformWMConfig, plan_flops: float, precision: str) -> None:
     """The key/value cache: each rollout step computes only the new frame's tokens (attending the
-    cached frames), against the full recompute, in this same run."""
+    cached frames), against the full recompute, in this same run, in the default precision."""
     T, S, iters = 3, cfg.cem_samples, cfg.cem_iterations
     cached_flops = S * iters * sum(dynamics_flops(cfg, 1, key_frames=k + 1) for k in range(T))
     print(f"CEM plan with the key/value cache: {cached_flops / 1e12:.2f} TFLOP ({cached_flops / plan_flops:.2f}x)")
     for micro in (16, 64):
-        base, _ = plan_time(True, micro, iters)
-        cached, _ = plan_time(True, micro, iters, kv_cache=True)
-        print(f"  bf16, micro-batch {micro:2d}: full recompute {base:5.1f} s, cached {cached:5.1f} s per plan "
+        base, _ = plan_time(None, micro, iters)
+        cached, _ = plan_time(None, micro, iters, kv_cache=True)
+        print(f"  {precision}, micro-batch {micro:2d}: full recompute {base:5.1f} s, cached {cached:5.1f} s per plan "
               f"-> {cached / base:.2f}x the time (target <= 0.40x)", flush=True)
 
 

@@ -85,6 +85,9 @@ class PolicyArgs:
     device: str = "cpu"
 
 
+BF16_CHOICES = {"auto": None, "true": True, "false": False}  # --plan.bf16 -> policy.plan_bf16
+
+
 @dataclass
 class PlanArgs:
     horizon: int | None = None  # grips per rollout (policies and random); None: the first checkpoint's policy.horizon
@@ -95,6 +98,9 @@ class PlanArgs:
     cost_space: str | None = None  # policy.cem_cost_space override: "latent" | "decoded" (the patch decoder's pixels)
     disagreement_weight: float | None = None  # policy.cem_disagreement_weight override (ensembles)
     pick: str | None = None  # policy.cem_pick override: "best" (lowest-cost sample) | "mean" (final elite mean)
+    # policy.plan_bf16 override: "auto" (bf16 autocast where this device computes bf16 natively, else
+    # fp32; policies/deform_wm/precision.py), "true" or "false"; None: the checkpoint's setting.
+    bf16: str | None = None
     # policy.cem_prior override: CEM first scores the training episodes' grip sequences. A checkpoint
     # trained without it reads them from the dataset its train_config.json names.
     prior: bool | None = None
@@ -206,6 +212,8 @@ def check_numeric_flags(args: EvalConfig) -> None:
     _at_least("--goals.seed_base", args.goals.seed_base, 0)
     if p.label and not re.fullmatch(r"[A-Za-z0-9_.-]+", p.label):
         raise ValueError(f"--plan.label={p.label!r}: expected letters, digits, '_', '.' or '-' only")
+    if p.bf16 is not None and str(p.bf16).lower() not in BF16_CHOICES:  # draccus reads true as 'True'
+        raise ValueError(f"--plan.bf16={p.bf16!r}: expected one of {tuple(BF16_CHOICES)}")
     if p.pick is not None and p.pick not in CEM_PICKS:
         raise ValueError(f"--plan.pick={p.pick!r}: expected one of {CEM_PICKS}")
     if p.cost_space is not None:
@@ -253,6 +261,8 @@ def load_policy(ckpt: Path, args: EvalConfig):
     if p.disagreement_weight is not None:
         c.cem_disagreement_weight = p.disagreement_weight
     c.cem_pick = c.cem_pick if p.pick is None else p.pick
+    if p.bf16 is not None:
+        c.plan_bf16 = BF16_CHOICES[str(p.bf16).lower()]
     if p.prior is not None:
         c.cem_prior = p.prior
     c.check_cem_iterations()  # e.g. --plan.iterations=0 with a checkpoint planning without the prior

@@ -209,6 +209,7 @@ def test_checkpoint_without_its_simulator_is_refused(tmp_path, artefacts):
     ("--random.draws=0", r"--random.draws=0: expected >= 1"),
     ("--plan.pick=last", r"--plan.pick='last': expected one of \('best', 'mean'\)"),
     ("--plan.label=a/b", r"--plan.label='a/b': expected letters, digits"),
+    ("--plan.bf16=fast", r"--plan.bf16='fast': expected one of \('auto', 'true', 'false'\)"),
     ("--sim.n_particles=0", r"sim.n_particles=0: expected a positive particle count"),
     ("--render.view_size=0", r"render.view_size=0.0: expected > 0"),
 ])

@@ -96,7 +96,10 @@ class DeformWMConfig(PreTrainedConfig):
     # before 2026-12-14, which load as "last") puts the newest frame at the last position.
     temporal_anchor: str = "first"
     predict_delta: bool = True  # dynamics predicts z_{t+1} - z_t (head zero-initialised: starts as "no change")
-    train_bf16: bool = True  # bf16 autocast inside forward (AMX on CPU, ~2x); loss in fp32
+    # bf16 autocast inside forward (loss in fp32). None: where this device computes bf16 natively
+    # (CUDA; a CPU with AMX or AVX512-BF16: 3-5x faster), fp32 elsewhere (an AVX2 CPU emulates
+    # bf16 12x slower than fp32); precision.py. True / False force it.
+    train_bf16: bool | None = None
     # Multi-step loss (TD-MPC2's latent consistency): also roll the dynamics open loop from the
     # first real frame of each window, feeding back its own predictions, and add the MSE of those
     # predictions x this weight. Planning rolls out open loop, so this trains what CEM uses.
@@ -140,7 +143,7 @@ class DeformWMConfig(PreTrainedConfig):
     # simulated episodes' windows (the same plans at 1/8 of the prior's scoring, policy README).
     cem_prior_copies: bool = False
     cem_prior_actions: list[list[list[float]]] | None = None
-    plan_bf16: bool = True  # bf16 autocast for planning, rollouts and the frozen encoder
+    plan_bf16: bool | None = None  # bf16 autocast for planning, rollouts and the frozen encoder; None as train_bf16
     # Rollouts keep each frame's keys and values and compute only the new frame per step (the same
     # predictions, ~2x fewer FLOPs at T = 3); needs temporal_anchor="first" and a rollout that fits
     # in n_history frames, else the full recompute runs (False: always, e.g. as a benchmark baseline).

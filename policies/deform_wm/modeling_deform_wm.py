@@ -36,7 +36,6 @@ import hashlib
 import json
 import time
 from collections import OrderedDict, deque
-from contextlib import nullcontext
 from pathlib import Path
 
 import numpy as np
@@ -52,18 +51,13 @@ from .configuration_deform_wm import DeformWMConfig
 from .dynamics import LatentDynamics
 from .encoders import build_encoder, load_dinov2_weights
 from .planner import cem_plan
+from .precision import autocast
 from .simulator_meta import (CHECKPOINT_SIM_FILE, DATASET_SIM_FILE, cell_centres_world, check_camera,
                              read_simulator_meta, write_simulator_meta)
 
 
 # config fields added after checkpoints were first saved -> the value those checkpoints behave as
 LEGACY_DEFAULTS = {"temporal_anchor": "last", "cem_prior": False}
-
-
-def _autocast(device: torch.device, enabled: bool):
-    if not enabled or device.type not in ("cpu", "cuda"):
-        return nullcontext()
-    return torch.autocast(device.type, dtype=torch.bfloat16)
 
 
 def embedding_std(z: Tensor) -> Tensor:
@@ -263,7 +257,7 @@ class DeformWMPolicy(PreTrainedPolicy):
                 for f in images]
         todo = [i for i, k in enumerate(keys) if k not in self._feature_cache]
         if todo:
-            with torch.no_grad(), _autocast(images.device, self.config.plan_bf16):
+            with torch.no_grad(), autocast(images.device, self.config.plan_bf16, "plan_bf16"):
                 fresh = self.encoder(images[todo]).float()
             for i, z in zip(todo, fresh, strict=True):
                 self._feature_cache[keys[i]] = z
@@ -284,7 +278,7 @@ class DeformWMPolicy(PreTrainedPolicy):
         frame_pad = batch.get(f"{cfg.image_key}_is_pad", torch.zeros(b, f1, dtype=torch.bool, device=frames.device))
         action_pad = batch.get(f"{ACTION}_is_pad", torch.zeros(b, h, dtype=torch.bool, device=frames.device))
         actions = self.normalize_actions(batch[ACTION].float())
-        with _autocast(frames.device, cfg.train_bf16):
+        with autocast(frames.device, cfg.train_bf16, "train_bf16"):
             if self.patch_decoder is not None:  # the patches are also the reconstruction target
                 patches = self.encoder.patches(frames.flatten(0, 1))
                 z = self.encoder.embed(patches)
@@ -410,7 +404,7 @@ class DeformWMPolicy(PreTrainedPolicy):
             a_hist = actions[:, :0]
         else:
             a_hist = self.normalize_actions(torch.as_tensor(history_actions, dtype=torch.float32, device=self.device))
-        with _autocast(self.device, self.config.plan_bf16):
+        with autocast(self.device, self.config.plan_bf16, "plan_bf16"):
             return self._rollout_normalized(z, a_hist, actions).float()
 
     # ---- planning --------------------------------------------------------------------
@@ -426,7 +420,7 @@ class DeformWMPolicy(PreTrainedPolicy):
             costs = []
             for lo in range(0, b * s, micro):  # goals x samples flattened into micro-batches
                 idx = torch.arange(lo, min(lo + micro, b * s), device=flat.device) // s
-                with _autocast(self.device, cfg.plan_bf16):
+                with autocast(self.device, cfg.plan_bf16, "plan_bf16"):
                     preds = torch.stack([self._rollout_normalized(z_hist[idx], a_hist[idx], flat[lo : lo + micro], m)
                                          for m in range(cfg.ensemble_size)]).float()  # (K, m, T, N, D)
                 sq = self.latent_cost(preds, z_goal[idx, None]).mean(0)  # (m, T), the members' mean

@@ -35,6 +35,7 @@ from lerobot.configs.train import TrainPipelineConfig
 
 from .action_prior import split_episodes
 from .configuration_deform_wm import DeformWMConfig
+from .precision import native_bf16, use_bf16
 
 CARD_TEMPLATE = Path(__file__).resolve().parents[2] / "cards" / "model_card.md"
 DEFAULT_EPOCHS = 10
@@ -200,6 +201,9 @@ def write_model_card(pretrained_dir: Path, cfg, curves: dict, facts: dict) -> Pa
     final_train = curves["train"][-1]["mse"] if curves["train"] else float("nan")
     final_val = curves["val"][-1]["mse"] if curves["val"] else float("nan")
     final_copy = curves["val"][-1].get("copy_mse", float("nan")) if curves["val"] else float("nan")
+    device = p.device or "cpu"
+    precision = (f"{p.train_bf16}: {'bf16' if use_bf16(device, p.train_bf16, 'train_bf16') else 'fp32'} "
+                 f"on {native_bf16(device)[1]}")
     table = "\n".join(f"| `{k}` | `{v}` |" for k, v in [
         ("encoder", p.encoder), ("encoder_input_size", p.encoder_input_size), ("n_patches", p.n_patches),
         ("latent_dim", p.latent_dim), ("n_history", p.n_history), ("depth", p.depth), ("width", p.width),
@@ -208,7 +212,7 @@ def write_model_card(pretrained_dir: Path, cfg, curves: dict, facts: dict) -> Pa
         ("predict_delta", p.predict_delta), ("gripper_frame_actions", p.gripper_frame_actions),
         ("optimizer", f"AdamW lr {cfg.optimizer.lr}, {p.optimizer_schedule} schedule"),
         ("batch_size", cfg.batch_size), ("steps", cfg.steps), ("epochs", facts.get("epochs") or round(cfg.steps / curves["steps_per_epoch"], 2)),
-        ("train_bf16", p.train_bf16), ("dataset", f"{cfg.dataset.repo_id} ({cfg.dataset.root})"),
+        ("train_bf16", precision), ("dataset", f"{cfg.dataset.repo_id} ({cfg.dataset.root})"),
         ("train episodes", len(cfg.dataset.episodes or [])),
         ("CEM", f"{p.cem_samples} samples x {p.cem_iterations} iterations, top-{p.cem_elites}, horizon {p.horizon}, "
                 f"{p.cem_cost_space} cost on {p.cem_cost_pool} x {p.cem_cost_pool} patch averages"
