@@ -113,7 +113,7 @@ def main():
     native, unit = native_bf16("cpu")
     f32, bf = matmul_gflops(torch.float32), matmul_gflops(torch.bfloat16, reps=5 if native else 1)
     print(f"matmul 2048^3: fp32 {f32:.0f} GFLOP/s, bf16 {bf:.1f} GFLOP/s; load average {os.getloadavg()[0]:.1f}", flush=True)
-    # Emulated bf16 (no AMX / AVX512-BF16) is 10-18x slower than fp32: timed once, over 1 CEM iteration.
+    # Emulated bf16 (no AMX / AVX512-BF16) is 12-17x slower than fp32: timed once, over 1 CEM iteration.
     auto = "bf16" if native else "fp32"
     print(f"bf16 {'native' if native else 'emulated'}: {unit}; the default (plan_bf16 / train_bf16 unset) "
           f"computes in {auto}", flush=True)

@@ -45,8 +45,8 @@ def use_bf16(device: torch.device | str, setting: bool | None, field: str) -> bo
     if key not in _REPORTED:
         _REPORTED.add(key)
         if setting and not native:
-            log.warning(f"{field}=true on {why}: bf16 is emulated there, ~10-18x slower than fp32 "
-                        f"(policies/deform_wm/precision.py); leave {field} unset (null) to compute in fp32")
+            log.warning(f"{field}=true on {why}: bf16 is emulated there (12-17x slower than fp32 on an AVX2 "
+                        f"CPU, policies/deform_wm/precision.py); leave {field} unset (null) to compute in fp32")
         elif setting is None:
             log.info(f"{field} unset: {'bf16 autocast' if chosen else 'fp32'} on {why}")
     return chosen
