@@ -97,7 +97,7 @@ class DeformWMConfig(PreTrainedConfig):
     temporal_anchor: str = "first"
     predict_delta: bool = True  # dynamics predicts z_{t+1} - z_t (head zero-initialised: starts as "no change")
     # bf16 autocast inside forward (loss in fp32). None: where this device computes bf16 natively
-    # (CUDA; a CPU with AMX or AVX512-BF16: 3-5x faster), fp32 elsewhere (an AVX2 CPU emulates
+    # (CUDA; a CPU with AMX or AVX512-BF16: 2-3x faster), fp32 elsewhere (an AVX2 CPU emulates
     # bf16, 12-17x slower than fp32); precision.py. True / False force it.
     train_bf16: bool | None = None
     # Multi-step loss (TD-MPC2's latent consistency): also roll the dynamics open loop from the
