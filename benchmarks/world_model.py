@@ -138,8 +138,12 @@ def main():
                 print(f"  bf16 {label:22s}: skipped (emulated)", flush=True)
                 continue
             fast = bf16 == native  # the precision this CPU computes fastest
-            slow = micro == 1 or not fast
-            it = (1 if micro == 1 and not fast or (bf16 and not native) else 2 if args.quick else 4) if slow else iters
+            if fast and micro != 1:
+                it = iters
+            elif (bf16 and not native) or (micro == 1 and not fast):  # emulated, or the slowest pair
+                it = 1
+            else:
+                it = 2 if args.quick else 4
             t, ran = plan_time(bf16, micro, it)
             full = t * iters / ran
             mark = "~" if ran != iters else " "

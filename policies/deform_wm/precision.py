@@ -10,6 +10,7 @@ logged once. An explicit True is honoured everywhere, with a warning where it is
 
 from __future__ import annotations
 
+import functools
 import logging
 from contextlib import nullcontext
 
@@ -22,16 +23,20 @@ CPU_BF16_UNITS = (("_is_amx_tile_supported", "AMX"), ("_is_avx512_bf16_supported
 
 def native_bf16(device: torch.device | str) -> tuple[bool, str]:
     """(whether this device computes bf16 natively, the unit or the CPU capability that decided it)."""
-    device = torch.device(device)
-    if device.type == "cuda":
+    return _native_bf16(torch.device(device).type)
+
+
+@functools.cache  # the hardware does not change; autocast() asks once per planning micro-batch
+def _native_bf16(device_type: str) -> tuple[bool, str]:
+    if device_type == "cuda":
         ok = torch.cuda.is_available() and torch.cuda.is_bf16_supported()
         return ok, "CUDA bf16" if ok else "CUDA without bf16"
-    if device.type == "cpu":
+    if device_type == "cpu":
         for probe, unit in CPU_BF16_UNITS:
             if getattr(torch.cpu, probe, lambda: False)():
                 return True, unit
         return False, f"this CPU ({torch.backends.cpu.get_cpu_capability()}, without AMX or AVX512-BF16)"
-    return False, f"{device.type} (no bf16 autocast here)"
+    return False, f"{device_type} (no bf16 autocast here)"
 
 
 def use_bf16(device: torch.device | str, setting: bool | None, field: str) -> bool:
