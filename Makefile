@@ -12,8 +12,12 @@ $(STAMP): pyproject.toml scripts/setup_env.sh
 demo: $(STAMP)
 	bash scripts/demo.sh
 
+# Two pytest workers, one test module each at a time (module fixtures built once; the Ray tests
+# share one worker): most tests run one single-threaded simulator or a tiny model, so the suite
+# used one of the 2 cores (user time 0.89x wall). TEST_WORKERS=0 runs it in one process.
+TEST_WORKERS ?= 2
 test: $(STAMP)
-	$(VENV)/bin/python -m pytest -q
+	$(VENV)/bin/python -m pytest -q -n $(TEST_WORKERS) --dist loadgroup
 
 reproduce: $(STAMP)
 	bash scripts/reproduce.sh

@@ -16,6 +16,7 @@ from tests.eval_fixtures import make_tiny_checkpoint, shared_goal_set
 from eval.evaluate import run_cli
 
 REPO = Path(__file__).resolve().parent.parent
+pytestmark = pytest.mark.xdist_group("ray")  # one Ray cluster at a time (make test runs 2 workers)
 TIMINGS = {"plan_time_s", "wall_time_s"}
 
 

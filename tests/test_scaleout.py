@@ -21,6 +21,7 @@ from tests.sim_fixtures import tiny_render
 from tests.wm_fixtures import IMAGE_KEY, TINY_FLAGS, tiny_real_export  # noqa: F401
 
 REPO = Path(__file__).resolve().parent.parent
+pytestmark = pytest.mark.xdist_group("ray")  # one Ray cluster at a time (make test runs 2 workers)
 BIN = Path(sys.executable).parent
 TINY = dict(repo_id="local/scale", episodes=3, val_episodes=1, grips=1)
 TINY_FLAGS_EXPORT = ["--episodes=3", "--val_episodes=1", "--grips=1", "--sim.n_particles=500", "--sim.grid_size=32",
