@@ -1,5 +1,7 @@
 import os
 
+import pytest
+
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1 prints its whole configuration per video otherwise
 # Ray (the scale-out tests): a single-machine cluster on the loopback address, and agents that may
@@ -30,7 +32,6 @@ def pytest_collection_modifyitems(config, items):
     """Under pytest-xdist's --dist loadgroup (make test), a module's tests stay in one worker, so
     its module-scoped fixtures (exports, trained checkpoints) are built once; a module that sets
     its own xdist_group (the Ray tests: one cluster at a time) joins that group instead."""
-    import pytest
 
     def group(item):
         mark = item.get_closest_marker("xdist_group")
