@@ -32,12 +32,8 @@ def pytest_collection_modifyitems(config, items):
     """Under pytest-xdist's --dist loadgroup (make test), a module's tests stay in one worker, so
     its module-scoped fixtures (exports, trained checkpoints) are built once; a module that sets
     its own xdist_group (the Ray tests: one cluster at a time) joins that group instead."""
-
-    def group(item):
-        mark = item.get_closest_marker("xdist_group")
-        return mark.args[0] if mark else item.module.__name__
-
     for item in items:
         if item.get_closest_marker("xdist_group") is None:
-            item.add_marker(pytest.mark.xdist_group(group(item)))
-    items.sort(key=lambda item: group(item) not in LONGEST_GROUPS)  # stable: the order within stays
+            item.add_marker(pytest.mark.xdist_group(item.module.__name__))
+    # stable: the order within each group stays
+    items.sort(key=lambda item: item.get_closest_marker("xdist_group").args[0] not in LONGEST_GROUPS)

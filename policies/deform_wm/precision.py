@@ -1,11 +1,12 @@
 """bf16 autocast where the hardware computes bf16, fp32 where it would only emulate it.
 
 bf16 pays only with native bf16 units: on a CPU with AMX (Sapphire Rapids and later) the ViT runs
-2-3x faster in bf16 than in fp32 (the policy README's speed table), but on an AVX2-only CPU (an AMD EPYC without AVX512-BF16,
-2026-12-17) bf16 matmuls run at 1.3 GFLOP/s against fp32's 104, and a training step of the demo
-model takes 14 s instead of 1.1 s. So the config's ``train_bf16`` / ``plan_bf16`` default to None:
-bf16 where this device has it natively (CUDA with bf16; a CPU with AMX or AVX512-BF16), fp32 elsewhere,
-logged once. An explicit True is honoured everywhere, with a warning where it is emulated.
+2-3x faster in bf16 than in fp32 (the policy README's speed table), but on an AVX2-only CPU (an
+AMD EPYC without AVX512-BF16, 2026-12-17) bf16 matmuls run at 1.3 GFLOP/s against fp32's 104, and
+a training step of the demo model takes 14 s instead of 1.1 s. So the config's ``train_bf16`` /
+``plan_bf16`` default to None: bf16 where this device has it natively (CUDA with bf16; a CPU with
+AMX or AVX512-BF16), fp32 elsewhere, logged once. An explicit True is honoured everywhere, with a
+warning where it is emulated.
 """
 
 from __future__ import annotations
