@@ -95,6 +95,7 @@ class PlanArgs:
     iterations: int | None = None
     elites: int | None = None
     cost_pool: int | None = None  # policy.cem_cost_pool override (patch window averaged before the cost)
+    cost_levels: int | None = None  # policy.cem_cost_levels override (pyramid of windows pool, 2 pool, ...)
     cost_space: str | None = None  # policy.cem_cost_space override: "latent" | "decoded" (the patch decoder's pixels)
     disagreement_weight: float | None = None  # policy.cem_disagreement_weight override (ensembles)
     pick: str | None = None  # policy.cem_pick override: "best" (lowest-cost sample) | "mean" (final elite mean)
@@ -193,7 +194,7 @@ def _at_least(flag: str, value, low: int = 1) -> None:
 def check_numeric_flags(args: EvalConfig) -> None:
     """Range checks of the overrides that are not a simulator setting (those: SimConfig.validate)."""
     p = args.plan
-    for name in ("horizon", "samples", "elites", "cost_pool"):
+    for name in ("horizon", "samples", "elites", "cost_pool", "cost_levels"):
         _at_least(f"--plan.{name}", getattr(p, name))
     _at_least("--plan.iterations", p.iterations, 0)
     for flag, value in (("--plan.prior_dataset", p.prior_dataset), ("--plan.prior_copies", p.prior_copies)):
@@ -255,6 +256,11 @@ def load_policy(ckpt: Path, args: EvalConfig):
     if not 1 <= c.cem_cost_pool <= c.patches_per_side:
         raise ValueError(f"--plan.cost_pool={c.cem_cost_pool}: expected 1..{c.patches_per_side} "
                          f"(patches per side of {ckpt})")
+    c.cem_cost_levels = c.cem_cost_levels if p.cost_levels is None else p.cost_levels
+    try:
+        c.check_cost_levels()
+    except ValueError as e:
+        raise ValueError(f"--plan.cost_levels / --plan.cost_pool with {ckpt}: {e}") from None
     if p.cost_space is not None:
         c.cem_cost_space = p.cost_space
         c.check_cost_space()  # as for a config.json with it: the learned encoder with its decoder
@@ -423,6 +429,7 @@ def policy_method(name: str, ckpt: Path, policy, horizon: int) -> Method:
     return Method(name, run, {"kind": "policy", "checkpoint": str(ckpt), "encoder": c.encoder,
                               "cem": {"samples": c.cem_samples, "iterations": c.cem_iterations,
                                       "elites": c.cem_elites, "cost_pool": c.cem_cost_pool,
+                                      "cost_levels": c.cem_cost_levels,
                                       "cost_space": c.cem_cost_space, "horizon": horizon,
                                       "prior": len(c.cem_prior_actions) if c.cem_prior else 0}})
 

@@ -57,8 +57,8 @@ def test_results_json(open_loop, artefacts):
     assert all(len(g["actions"]) == 1 for g in wm["per_goal"])
     assert all(len(g["actions"]) == 2 for g in replay["per_goal"])  # the goal's own 2 grips
     assert wm["mean"]["plan_time_s"] > 0 and wm["mean"]["final_latent_cost"] is not None
-    assert wm["cem"] == {"samples": 4, "iterations": 2, "elites": 2, "cost_pool": 2, "cost_space": "latent",
-                         "horizon": 1, "prior": 0}
+    assert wm["cem"] == {"samples": 4, "iterations": 2, "elites": 2, "cost_pool": 2, "cost_levels": 1,
+                         "cost_space": "latent", "horizon": 1, "prior": 0}
     # Nearest-neighbour distances are far below 1 m, so d^2 < d: the squared form is the smaller one.
     assert 0 < noop["mean"]["chamfer_sq"] < noop["mean"]["chamfer_l2"]
 
@@ -145,6 +145,19 @@ def test_cost_pool_override_is_checked(tmp_path, artefacts):
         main([f"--policy.path={ckpt}", f"--goals.path={goals}", f"--output_dir={tmp_path / 'o'}",
               "--plan.cost_pool=9"])
     assert not (tmp_path / "o" / "results.json").exists()
+
+
+def test_cost_levels_override_is_checked(tmp_path, artefacts):
+    from eval.evaluate import EvalConfig, load_policy
+
+    _, goals, ckpt = artefacts  # 4 patches per side, cost_pool 2: windows 2, 4 fit, 8 does not
+    with pytest.raises(ValueError, match=r"--plan.cost_levels / --plan.cost_pool with .*cem_cost_levels=3: .* = 8 <= 4"):
+        main([f"--policy.path={ckpt}", f"--goals.path={goals}", f"--output_dir={tmp_path / 'o'}",
+              "--plan.cost_levels=3"])
+    assert not (tmp_path / "o" / "results.json").exists()
+    args = EvalConfig()
+    args.plan.cost_levels = 2
+    assert load_policy(ckpt, args).config.cem_cost_levels == 2
 
 
 def test_cost_space_override_is_checked(tmp_path, artefacts):

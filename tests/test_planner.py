@@ -301,6 +301,39 @@ def test_decoded_cost_is_the_mse_of_the_pooled_decoded_patches():
     np.testing.assert_allclose(info["final_cost"], cost, rtol=0.05, atol=1e-3)
 
 
+def test_cost_levels_average_the_mse_over_coarser_windows():
+    """cem_cost_levels=L: the mean of the MSEs after averaging windows pool, 2 pool, ... patches,
+    checked by hand on a 4 x 4 grid where the two latents differ in one patch only."""
+    policy = DeformWMPolicy(tiny_config(cem_cost_pool=1, cem_cost_levels=3)).eval()
+    cfg = policy.config
+    assert cfg.patches_per_side == 4
+    z, z_goal = torch.zeros(1, cfg.n_patches, cfg.latent_dim), torch.zeros(1, cfg.n_patches, cfg.latent_dim)
+    z[0, 5] = 2.0  # one patch, every dimension 2 away from the goal
+    n = cfg.n_patches
+    # per patch: 4 / 16 patches; 2 x 2 windows: (2/4)^2 over 4 windows; 4 x 4: (2/16)^2 over 1 window
+    per_level = [4 / n, (2 / 4) ** 2 / 4, (2 / 16) ** 2]
+    assert policy.latent_cost(z, z_goal, levels=1).item() == pytest.approx(per_level[0])
+    assert policy.latent_cost(z, z_goal).item() == pytest.approx(np.mean(per_level))
+    assert policy.latent_cost(z, z_goal, pool=2, levels=2).item() == pytest.approx(np.mean(per_level[1:]))
+    # a shift the finest level cannot tell from a larger one, the coarse levels can
+    near, far = torch.zeros_like(z), torch.zeros_like(z)
+    near[0, 1], far[0, 15] = 2.0, 2.0  # z_goal' has its patch at 0: 1 patch away vs 3 rows and columns away
+    goal = torch.zeros_like(z)
+    goal[0, 0] = 2.0
+    fine = [policy.latent_cost(x, goal, levels=1).item() for x in (near, far)]
+    pyramid = [policy.latent_cost(x, goal).item() for x in (near, far)]
+    assert fine[0] == pytest.approx(fine[1]) and pyramid[0] < pyramid[1]
+
+
+@pytest.mark.parametrize("kw, expected", [
+    (dict(cem_cost_levels=0), r"policy.cem_cost_levels=0: expected >= 1"),
+    (dict(cem_cost_pool=2, cem_cost_levels=3), r"coarsest window cem_cost_pool x 2\^\(levels-1\) = 8 <= 4"),
+])
+def test_cost_levels_errors_name_the_field(kw, expected):
+    with pytest.raises(ValueError, match=expected):
+        tiny_config(**kw)
+
+
 @pytest.mark.parametrize("kw, expected", [
     (dict(cem_cost_space="pixels"), r"policy.cem_cost_space='pixels': expected one of \('latent', 'decoded'\)"),
     (dict(cem_cost_space="decoded", recon_weight=0.0), "needs the patch decoder .* recon_weight=0.0"),

@@ -126,6 +126,11 @@ class DeformWMConfig(PreTrainedConfig):
     # Per-patch distances of the learned encoder are dominated by surface texture; averaging
     # 2 x 2 patches keeps the silhouette (benchmarks/latent_cost_alignment.py measures this).
     cem_cost_pool: int = 2
+    # Levels of a pyramid of such windows: the cost is the mean of the MSEs after averaging windows
+    # of cem_cost_pool x 2^l patches, l = 0..levels-1 (1: the one window above). The patch decoder
+    # is linear, so a coarser window compares a blurred image: its distance keeps growing after two
+    # silhouettes stop overlapping, where the fine one no longer changes.
+    cem_cost_levels: int = 1
     # Where the cost compares the pooled patches: "latent", the encoder's (LayerNorm'd) latents, or
     # "decoded", their image under the linear patch decoder (recon_weight > 0): a metric on the
     # latents that keeps only what shows in the pixels (benchmarks/latent_cost_alignment.py ranks
@@ -177,6 +182,7 @@ class DeformWMConfig(PreTrainedConfig):
         if not 1 <= self.cem_cost_pool <= self.patches_per_side:
             raise ValueError(f"policy.cem_cost_pool={self.cem_cost_pool}: expected 1..{self.patches_per_side} "
                              f"(patches per side)")
+        self.check_cost_levels()
         if self.encoder_input_size % self.patch_size:
             raise ValueError(
                 f"policy.encoder_input_size={self.encoder_input_size} is not a multiple of "
@@ -217,6 +223,12 @@ class DeformWMConfig(PreTrainedConfig):
         if self.cem_iterations < 0 or (self.cem_iterations == 0 and (not self.cem_prior or self.cem_pick != "best")):
             raise ValueError(f"policy.cem_iterations={self.cem_iterations} (cem_prior={self.cem_prior}, cem_pick="
                              f"{self.cem_pick!r}): expected >= 1, or 0 with cem_prior=true and cem_pick='best'")
+
+    def check_cost_levels(self) -> None:
+        coarsest = self.cem_cost_pool * 2 ** max(self.cem_cost_levels - 1, 0)
+        if self.cem_cost_levels < 1 or coarsest > self.patches_per_side:
+            raise ValueError(f"policy.cem_cost_levels={self.cem_cost_levels}: expected >= 1 with the coarsest window "
+                             f"cem_cost_pool x 2^(levels-1) = {coarsest} <= {self.patches_per_side} (patches per side)")
 
     def check_cost_space(self) -> None:
         if self.cem_cost_space not in CEM_COST_SPACES:

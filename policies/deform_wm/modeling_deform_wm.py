@@ -329,25 +329,28 @@ class DeformWMPolicy(PreTrainedPolicy):
             return per_sample + extra, info
         return mse + extra, info
 
-    def latent_cost(self, z: Tensor, z_goal: Tensor, pool: int | None = None, space: str | None = None) -> Tensor:
+    def latent_cost(self, z: Tensor, z_goal: Tensor, pool: int | None = None, space: str | None = None,
+                    levels: int | None = None) -> Tensor:
         """Planning cost: MSE between patch latents (..., N, D) after averaging k x k windows
-        of the patch grid (k = ``pool``, default ``cem_cost_pool``) -> (...); in ``space``
-        "decoded" (default ``cem_cost_space``) between the patch decoder's images of those averages
+        of the patch grid (k = ``pool``, default ``cem_cost_pool``) -> (...), the mean over
+        ``levels`` (default ``cem_cost_levels``) windows k, 2k, 4k ...; in ``space`` "decoded"
+        (default ``cem_cost_space``) between the patch decoder's images of those averages
         (it is linear, so they are the averages of the decoded patches, and its bias cancels)."""
-        k = pool or self.config.cem_cost_pool
+        k0, n_levels = pool or self.config.cem_cost_pool, levels or self.config.cem_cost_levels
         z, z_goal = torch.broadcast_tensors(z.float(), z_goal.float())
-        if k > 1:
-            lead, d, side = z.shape[:-2], z.shape[-1], self.config.patches_per_side
+        lead, d, side = z.shape[:-2], z.shape[-1], self.config.patches_per_side
 
-            def pool_windows(x: Tensor) -> Tensor:
-                grid = x.reshape(-1, side, side, d).permute(0, 3, 1, 2)
-                return F.avg_pool2d(grid, k, ceil_mode=True).flatten(2).transpose(1, 2).reshape(*lead, -1, d)
+        def pool_windows(x: Tensor, k: int) -> Tensor:
+            grid = x.reshape(-1, side, side, d).permute(0, 3, 1, 2)
+            return F.avg_pool2d(grid, k, ceil_mode=True).flatten(2).transpose(1, 2).reshape(*lead, -1, d)
 
-            z, z_goal = pool_windows(z), pool_windows(z_goal)
-        diff = z - z_goal
-        if (space or self.config.cem_cost_space) == "decoded":
-            diff = F.linear(diff, self.patch_decoder.weight.detach().float())
-        return diff.pow(2).mean(dim=(-2, -1))
+        costs = []
+        for k in (k0 * 2**level for level in range(n_levels)):
+            diff = pool_windows(z, k) - pool_windows(z_goal, k) if k > 1 else z - z_goal
+            if (space or self.config.cem_cost_space) == "decoded":
+                diff = F.linear(diff, self.patch_decoder.weight.detach().float())
+            costs.append(diff.pow(2).mean(dim=(-2, -1)))
+        return costs[0] if n_levels == 1 else torch.stack(costs).mean(0)
 
     def disagreement(self, z_members: Tensor) -> Tensor:
         """Ensemble spread of predicted latents (K, ..., N, D) -> (...): the variance over members,
