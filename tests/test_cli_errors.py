@@ -150,6 +150,10 @@ def test_deform_train_user_errors_are_one_line(dataset, tmp_path):
                    "deform-train: error: policy.encoder='resnet': expected one of")
     assert in_process_error("deform-train", train_cli, [*args, "--dataset.epsiodes=[0]"]) == (
         "deform-train: error: --dataset.epsiodes is an unknown flag; did you mean --dataset.episodes?")
+    assert in_process_error("deform-train", train_cli, [*args, "--curves.max_frames=0"]) == (
+        "deform-train: error: --curves.max_frames=0: expected >= 1 (or None: all frames)")
+    assert in_process_error("deform-train", train_cli, [*args, "--curves.max_frame=9"]) == (
+        "deform-train: error: --curves.max_frame is an unknown flag; did you mean --curves.max_frames?")
     broken = tmp_path / "broken"
     shutil.copytree(dataset, broken)
     parquet = next((broken / "data").rglob("*.parquet"))

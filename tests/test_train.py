@@ -127,3 +127,17 @@ def test_deform_train_writes_curves_and_card(tiny_real_export, tmp_path):
          "--resume=true", "--steps=9"], cwd=tmp_path)
     resumed = json.loads((out / "curves.json").read_text())
     assert [p["step"] for p in resumed["val"]] == [0, 3, 6, 9] and resumed["val"][:3] == curves["val"]
+    assert [p["frames"] for p in resumed["train"]] == [9] * 4 and resumed["max_frames"] == 512
+    # the curves pass on fewer frames (evenly spaced), then skipped: flags of deform-train, not lerobot-train's
+    run([str(BIN / "deform-train"), f"--config_path={out / 'checkpoints/last/pretrained_model/train_config.json'}",
+         "--resume=true", "--steps=12", "--curves.max_frames=2"], cwd=tmp_path)
+    fewer = json.loads((out / "curves.json").read_text())
+    assert [p["frames"] for p in fewer["train"]] == [9, 2, 2, 2, 2] and [p["frames"] for p in fewer["val"]] == [3, 2, 2, 2, 2]
+    assert fewer["train"][:1] == resumed["train"][:1] and fewer["train"][3]["mse"] != resumed["train"][3]["mse"]
+    card_path = out / "checkpoints" / "last" / "pretrained_model" / "README.md"
+    assert "scored on 2 train frames, 2 val frames (at most 2 per split" in card_path.read_text()
+    run([str(BIN / "deform-train"), f"--config_path={out / 'checkpoints/last/pretrained_model/train_config.json'}",
+         "--resume=true", "--steps=15", "--curves.enable=false"], cwd=tmp_path)
+    assert json.loads((out / "curves.json").read_text()) == fewer  # not recomputed, not overwritten
+    assert "not computed: `--curves.enable=false`" in card_path.read_text()
+    assert (out / "checkpoints" / "000015").is_dir()

@@ -10,6 +10,8 @@ the training loop are exactly lerobot-train's. Before training (``prepare``):
 - ``--dataset.episodes`` = the ``train`` split of meta/info.json unless given;
 - ``--epochs=N`` (default 10 when --steps is not given) sets ``--steps = N * ceil(train_frames / batch_size)``;
 - ``--save_freq`` defaults to one epoch: the curves are computed from those checkpoints.
+- ``--curves.max_frames`` (512) caps the frames of each split scored per checkpoint (evenly spaced;
+  a dataset with deform-augment's copies has 8x the frames), ``--curves.enable=false`` skips the pass.
 After training (``write_curves``, ``write_model_card``): the teacher-forced MSE of every saved
 checkpoint on the ``train`` and ``val`` splits (and of the "nothing changes" predictor in the same
 latents), epoch 0 being the policy initialised with the run's seed, into ``OUTPUT_DIR/curves.json``
@@ -42,6 +44,21 @@ DEFAULT_EPOCHS = 10
 
 
 @dataclass
+class CurvesConfig:
+    """The post-training pass over the saved checkpoints (curves.json, loss_curves.png)."""
+
+    enable: bool = True
+    # Frames of each split scored per checkpoint, evenly spaced over the split (None: all). The
+    # pass costs one teacher-forced forward per frame and checkpoint: ~0.2 s per frame on 2 CPU
+    # cores at 196 px, so all 1,200 frames of 50 episodes and their copies take ~4 min per checkpoint.
+    max_frames: int | None = 512
+
+    def validate(self) -> None:
+        if self.max_frames is not None and self.max_frames < 1:
+            raise ValueError(f"--curves.max_frames={self.max_frames}: expected >= 1 (or None: all frames)")
+
+
+@dataclass
 class DeformTrainConfig(TrainPipelineConfig):
     """lerobot-train's configuration with deform-train's defaults, plus --epochs."""
 
@@ -50,12 +67,19 @@ class DeformTrainConfig(TrainPipelineConfig):
     steps: int | None = None  # None: from --epochs
     epochs: float | None = None  # None: DEFAULT_EPOCHS unless --steps is given
     save_freq: int | None = None  # None: one checkpoint per epoch (the curves are computed from them)
+    curves: CurvesConfig = field(default_factory=CurvesConfig)  # deform-train's own; not in train_config.json
 
     @classmethod
-    def from_pretrained(cls, *args, **kwargs) -> "DeformTrainConfig":
-        """--config_path (resume): the run's train_config.json, read exactly as lerobot-train reads it."""
-        plain = TrainPipelineConfig.from_pretrained(*args, **kwargs)
-        return cls(**{f.name: getattr(plain, f.name) for f in dataclasses.fields(TrainPipelineConfig) if f.init})
+    def from_pretrained(cls, *args, cli_args: list[str] = (), **kwargs) -> "DeformTrainConfig":
+        """--config_path (resume): the run's train_config.json, read exactly as lerobot-train reads
+        it; the --curves.* flags (not lerobot-train's) apply to this run's pass."""
+        import draccus
+
+        own = [a for a in cli_args if a.startswith("--curves.")]
+        plain = TrainPipelineConfig.from_pretrained(*args, cli_args=[a for a in cli_args if a not in own], **kwargs)
+        cfg = cls(**{f.name: getattr(plain, f.name) for f in dataclasses.fields(TrainPipelineConfig) if f.init})
+        cfg.curves = draccus.parse(config_class=CurvesConfig, args=["--" + a[len("--curves."):] for a in own])
+        return cfg
 
     def lerobot_config(self) -> TrainPipelineConfig:
         """The same settings as the plain TrainPipelineConfig lerobot-train runs on (and saves)."""
@@ -74,6 +98,7 @@ def steps_per_epoch(cfg: TrainPipelineConfig) -> int:
 def prepare(cfg: DeformTrainConfig) -> tuple[TrainPipelineConfig, dict]:
     """Epochs -> steps, the train split, one checkpoint per epoch; returns (lerobot's config, run facts)."""
     facts = {"epochs": None, "steps_per_epoch": None}
+    cfg.curves.validate()
     if cfg.resume:  # everything comes from the run's train_config.json
         return cfg.lerobot_config(), facts
     if cfg.epochs is not None and cfg.steps is not None:
@@ -96,8 +121,8 @@ def prepare(cfg: DeformTrainConfig) -> tuple[TrainPipelineConfig, dict]:
 
 
 # ---- curves from the saved checkpoints -------------------------------------------------------------
-def cached_batches(cfg: TrainPipelineConfig, policy_cfg, episodes: list[int]) -> list[dict]:
-    """The split's training windows, decoded once for all checkpoints."""
+def cached_batches(cfg: TrainPipelineConfig, policy_cfg, episodes: list[int], max_frames: int | None) -> list[dict]:
+    """The split's training windows (at most max_frames, evenly spaced), decoded once for all checkpoints."""
     from lerobot.datasets import LeRobotDataset, LeRobotDatasetMetadata
     from lerobot.datasets.factory import resolve_delta_timestamps
 
@@ -105,6 +130,8 @@ def cached_batches(cfg: TrainPipelineConfig, policy_cfg, episodes: list[int]) ->
     ds = LeRobotDataset(cfg.dataset.repo_id, root=cfg.dataset.root, episodes=episodes,
                         delta_timestamps=resolve_delta_timestamps(policy_cfg, meta),
                         video_backend=cfg.dataset.video_backend)
+    if max_frames is not None and len(ds) > max_frames:
+        ds = torch.utils.data.Subset(ds, sorted({round(i) for i in torch.linspace(0, len(ds) - 1, max_frames).tolist()}))
     loader = torch.utils.data.DataLoader(ds, batch_size=cfg.batch_size, shuffle=False, num_workers=0)
     return list(tqdm(loader, desc="decoding curve data", leave=False))
 
@@ -135,7 +162,7 @@ def initial_policy(cfg: TrainPipelineConfig):
     return make_policy(cfg.policy, ds_meta=LeRobotDatasetMetadata(cfg.dataset.repo_id, root=cfg.dataset.root))
 
 
-def checkpoint_curves(cfg: TrainPipelineConfig, spe: int) -> dict:
+def checkpoint_curves(cfg: TrainPipelineConfig, spe: int, curves_cfg: CurvesConfig) -> dict:
     from .modeling_deform_wm import DeformWMPolicy
 
     out_dir = Path(cfg.output_dir)
@@ -147,10 +174,11 @@ def checkpoint_curves(cfg: TrainPipelineConfig, spe: int) -> dict:
         val_eps = []
     if not val_eps:
         logging.warning("deform-train: no 'val' split in meta/info.json: no validation curve")
-    splits = {"train": cached_batches(cfg, cfg.policy, train_eps)}
+    splits = {"train": cached_batches(cfg, cfg.policy, train_eps, curves_cfg.max_frames)}
     if val_eps:
-        splits["val"] = cached_batches(cfg, cfg.policy, val_eps)
-    curves = {"steps_per_epoch": spe, "train": [], "val": []}
+        splits["val"] = cached_batches(cfg, cfg.policy, val_eps, curves_cfg.max_frames)
+    frames = {split: sum(len(b["index"]) for b in batches) for split, batches in splits.items()}
+    curves = {"steps_per_epoch": spe, "train": [], "val": [], "max_frames": curves_cfg.max_frames}
     models = [(int(c.name), c / "pretrained_model") for c in ckpts]
     old = out_dir / "curves.json"
     if cfg.resume and old.is_file():  # the policy before training is gone: keep the first run's epoch 0
@@ -164,11 +192,13 @@ def checkpoint_curves(cfg: TrainPipelineConfig, spe: int) -> dict:
         policy.to(cfg.policy.device)
         for split, batches in splits.items():
             mse, copy = teacher_forced_mse(policy, batches)
-            curves[split].append({"epoch": step / spe, "step": step, "mse": mse, "copy_mse": copy})
+            curves[split].append({"epoch": step / spe, "step": step, "mse": mse, "copy_mse": copy,
+                                  "frames": frames[split]})
     curves["note"] = ("teacher-forced MSE of the policy saved at each step (epoch 0: initialised with the run's "
                       "seed, before training) on the dataset's train and val splits; copy_mse: the same MSE for "
                       "predicting 'nothing changes' (z_{t+1} = z_t) in that policy's latents, the baseline a "
-                      "useful model beats")
+                      "useful model beats; frames: how many of the split's frames that point scored (evenly spaced, "
+                      "at most max_frames)")
     return curves
 
 
@@ -195,12 +225,21 @@ def write_curves(out_dir: Path, curves: dict) -> dict:
     return curves
 
 
+def curve_frames(curves: dict) -> str:
+    points = {split: curves[split][-1] for split in ("train", "val") if curves[split]}
+    if not points:
+        return "not computed: `--curves.enable=false`"
+    scored = ", ".join(f"{p['frames']} {split} frames" if "frames" in p else f"all {split} frames"
+                       for split, p in points.items())
+    cap = curves.get("max_frames")
+    return f"the last checkpoint scored on {scored}" + (f" (at most {cap} per split, evenly spaced)" if cap else "")
+
+
 def write_model_card(pretrained_dir: Path, cfg, curves: dict, facts: dict) -> Path:
     template = CARD_TEMPLATE.read_text() if CARD_TEMPLATE.is_file() else "# deform_wm\n\n{{config}}\n\n{{evaluation}}\n"
     p = cfg.policy
-    final_train = curves["train"][-1]["mse"] if curves["train"] else float("nan")
-    final_val = curves["val"][-1]["mse"] if curves["val"] else float("nan")
-    final_copy = curves["val"][-1].get("copy_mse", float("nan")) if curves["val"] else float("nan")
+    def last(split: str, key: str) -> str:  # no points: the pass was skipped (or no val split)
+        return f"{curves[split][-1][key]:.5f}" if curves[split] else "not computed"
     device = p.device or "cpu"
     precision = (f"{p.train_bf16}: {'bf16' if use_bf16(device, p.train_bf16, 'train_bf16') else 'fp32'} "
                  f"on {native_bf16(device)[1]}")
@@ -217,9 +256,9 @@ def write_model_card(pretrained_dir: Path, cfg, curves: dict, facts: dict) -> Pa
         ("CEM", f"{p.cem_samples} samples x {p.cem_iterations} iterations, top-{p.cem_elites}, horizon {p.horizon}, "
                 f"{p.cem_cost_space} cost on {p.cem_cost_pool} x {p.cem_cost_pool} patch averages"
                 + (f", first the {len(p.cem_prior_actions or [])} training grip sequences" if p.cem_prior else ""))])
-    values = {"config": "| setting | value |\n|---|---|\n" + table, "final_train_mse": f"{final_train:.5f}",
-              "final_val_mse": f"{final_val:.5f}", "final_val_copy_mse": f"{final_copy:.5f}", "encoder": p.encoder, "repo_id": str(cfg.dataset.repo_id),
-              "steps": str(cfg.steps)}
+    values = {"config": "| setting | value |\n|---|---|\n" + table, "final_train_mse": last("train", "mse"),
+              "final_val_mse": last("val", "mse"), "final_val_copy_mse": last("val", "copy_mse"), "encoder": p.encoder, "repo_id": str(cfg.dataset.repo_id),
+              "steps": str(cfg.steps), "curve_frames": curve_frames(curves)}
     for key, value in values.items():
         template = template.replace("{{" + key + "}}", value)
     path = pretrained_dir / "README.md"
@@ -235,10 +274,16 @@ def run(cfg: DeformTrainConfig) -> dict:
     lerobot_train.train(train_cfg)
     out_dir = Path(train_cfg.output_dir)
     spe = facts["steps_per_epoch"] or (steps_per_epoch(train_cfg) if train_cfg.dataset.root else train_cfg.save_freq)
-    curves = write_curves(out_dir, checkpoint_curves(train_cfg, spe))
     last = out_dir / "checkpoints" / "last" / "pretrained_model"
+    if cfg.curves.enable:
+        curves = write_curves(out_dir, checkpoint_curves(train_cfg, spe, cfg.curves))
+        wrote = f"{out_dir / 'curves.json'}, {out_dir / 'loss_curves.png'}, "
+    else:
+        curves, wrote = {"steps_per_epoch": spe, "train": [], "val": []}, ""
+        logging.info(f"deform-train: --curves.enable=false: no curves pass ({out_dir / 'curves.json'} not written "
+                     f"or updated)")
     card = write_model_card(last, train_cfg, curves, facts)
-    logging.info(f"deform-train: wrote {out_dir / 'curves.json'}, {out_dir / 'loss_curves.png'}, {card}")
+    logging.info(f"deform-train: wrote {wrote}{card}")
     return curves
 
 
