@@ -4,8 +4,9 @@ the shape after each grip, from its particles/) is rendered by the export's came
 goal every cost ranks them: the true Chamfer distance of the particles (the reference), the pixel
 MSE of the RGB images the models see, the MSE of the height maps the renderer shades them from,
 the silhouette mismatch, and for each checkpoint its latent cost on k x k patch windows
-(policy.cem_cost_pool = k) in both cost spaces: the encoder's latents and their image under the
-patch decoder (policy.cem_cost_space=decoded). A cost that identifies shapes picks a state
+(policy.cem_cost_pool = k; --levels: pyramids of them, policy.cem_cost_levels) in both cost
+spaces: the encoder's latents and their image under the patch decoder
+(policy.cem_cost_space=decoded). A cost that identifies shapes picks a state
 (top-1) whose true distance is near the best one's, and ranks all states like the Chamfer
 distance (Spearman rho). It separates "the image does not show the shape" from "the model
 predicts the image wrongly" without any planning, in a few minutes:
@@ -64,6 +65,9 @@ def main() -> None:
     ap.add_argument("goals", nargs="+", type=Path)
     ap.add_argument("--split", default="train", help="the dataset split whose states are ranked, or 'all'")
     ap.add_argument("--pools", type=int, nargs="+", default=[1, 2], help="patch windows of the latent costs")
+    ap.add_argument("--levels", type=int, nargs="+", default=[1],
+                    help="pyramid levels of each latent cost (policy.cem_cost_levels); levels that do not fit "
+                         "a checkpoint's patch grid are left out")
     ap.add_argument("--checkpoint", action="append", default=[], help="a world model whose latent cost to rank by")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", type=Path)
@@ -99,7 +103,9 @@ def main() -> None:
                 z_goal = p.encode(g_rgb[None])
                 for space in ("latent", "decoded") if p.patch_decoder is not None else ("latent",):
                     for k in a.pools:
-                        costs[f"{name} {space} pool {k}"] = p.latent_cost(z, z_goal, pool=k, space=space).numpy()
+                        for n in (n for n in a.levels if k * 2 ** (n - 1) <= p.config.patches_per_side):
+                            label = f"{name} {space} pool {k}" + (f" levels {n}" if n > 1 else "")
+                            costs[label] = p.latent_cost(z, z_goal, pool=k, space=space, levels=n).numpy()
             row = {}
             for name, c in costs.items():
                 order = np.argsort(c, kind="stable")

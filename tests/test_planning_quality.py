@@ -1,5 +1,5 @@
 """Planning-quality levers of the world model: the multi-step (open-loop) loss against a
-hand-computed case, and the ensemble's disagreement cost."""
+hand-computed case, the training noise on fed-back inputs, and the ensemble's disagreement cost."""
 
 import pytest
 import torch
@@ -67,6 +67,27 @@ def test_multistep_loss_trains_and_is_off_by_default():
     assert all(p.grad is not None for p in policy.dynamics.blocks.parameters())
     _, info0 = DeformWMPolicy(tiny_config()).forward(_batch(policy))
     assert "open_loop_mse" not in info0
+
+
+@pytest.mark.parametrize("padded, counted", [([2, 3], "position 0"), ([0, 3], "position 1")])
+def test_input_noise_spares_the_first_real_frame(padded, counted):
+    """dynamics_input_noise: noise on the inputs after each window's first real frame, in training
+    only. With the frames `padded` the loss counts one prediction (`counted`), which frame-causal
+    attention makes depend on the first real frame alone: the noise must not change it."""
+    torch.manual_seed(0)
+    noisy = DeformWMPolicy(tiny_config(dynamics_input_noise=1.0, train_bf16=False)).train()
+    clean = DeformWMPolicy(tiny_config(train_bf16=False)).train()
+    clean.load_state_dict(noisy.state_dict())
+    batch = _batch(noisy)
+    pad = torch.zeros(2, noisy.config.n_history + 1, dtype=torch.bool)
+    pad[:, padded] = True
+    one_pair = {**batch, f"{noisy.config.image_key}_is_pad": pad}
+    assert noisy.forward(one_pair)[1]["mse"] == pytest.approx(clean.forward(one_pair)[1]["mse"], rel=1e-6)
+    assert noisy.forward(batch)[1]["mse"] != pytest.approx(clean.forward(batch)[1]["mse"], rel=1e-3)
+    noisy.eval(), clean.eval()  # not at inference
+    assert noisy.forward(batch)[1]["mse"] == pytest.approx(clean.forward(batch)[1]["mse"], rel=1e-6)
+    with pytest.raises(ValueError, match=r"policy.dynamics_input_noise=-0.1: expected >= 0"):
+        tiny_config(dynamics_input_noise=-0.1)
 
 
 def test_ensemble_members_differ_and_disagreement_is_their_variance():

@@ -104,6 +104,11 @@ class DeformWMConfig(PreTrainedConfig):
     # first real frame of each window, feeding back its own predictions, and add the MSE of those
     # predictions x this weight. Planning rolls out open loop, so this trains what CEM uses.
     multistep_weight: float = 0.0
+    # Noise injection (Sanchez-Gonzalez et al. 2020, "Learning to Simulate"): in training, Gaussian
+    # noise of this std (latent units) on the dynamics' input latents after each window's first
+    # frame, the frames a plan's rollout feeds back from its own predictions; the target stays
+    # the clean next frame, so the model learns to correct errors like its own at no extra passes.
+    dynamics_input_noise: float = 0.0
     # Ensemble of independently initialised dynamics sharing the encoder; the planning cost adds
     # cem_disagreement_weight x the members' variance of the predicted final latents (pooled like
     # the cost), so CEM avoids grips the model does not know.
@@ -208,6 +213,8 @@ class DeformWMConfig(PreTrainedConfig):
         if self.multistep_weight < 0 or self.cem_disagreement_weight < 0:
             raise ValueError(f"policy.multistep_weight={self.multistep_weight}, policy.cem_disagreement_weight="
                              f"{self.cem_disagreement_weight}: expected >= 0")
+        if not self.dynamics_input_noise >= 0:
+            raise ValueError(f"policy.dynamics_input_noise={self.dynamics_input_noise}: expected >= 0")
         if len(self.action_low) != len(self.action_high):
             raise ValueError("policy.action_low and policy.action_high differ in length")
         if self.cem_prior_actions is not None:

@@ -286,13 +286,17 @@ class DeformWMPolicy(PreTrainedPolicy):
                 z = self.encode_frames(frames.flatten(0, 1))
             z = z.reshape(b, f1, cfg.n_patches, -1)
             valid_in = ~frame_pad[:, :h] & ~action_pad
+            z_in = z[:, :h]
+            if self.training and cfg.dynamics_input_noise > 0:  # not on the first real frame: a rollout's is real
+                after_first = ((~frame_pad[:, :h]).cumsum(1) > 1)[:, :, None, None]
+                z_in = z_in + torch.randn_like(z_in) * cfg.dynamics_input_noise * after_first
             preds, open_preds = [], []
             for m in range(cfg.ensemble_size):
                 if cfg.multistep_weight > 0:
-                    teacher, open_loop = self.open_loop(z[:, :h], actions, valid_in, m)
+                    teacher, open_loop = self.open_loop(z_in, actions, valid_in, m)
                     open_preds.append(open_loop)
                 else:
-                    teacher = self.predict_next(z[:, :h], actions, valid_in, m)
+                    teacher = self.predict_next(z_in, actions, valid_in, m)
                 preds.append(teacher)
         valid = (valid_in & ~frame_pad[:, 1:]).float()  # (B, H): input, action and target real
 
