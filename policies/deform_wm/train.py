@@ -60,7 +60,7 @@ class CurvesConfig:
 
 @dataclass
 class DeformTrainConfig(TrainPipelineConfig):
-    """lerobot-train's configuration with deform-train's defaults, plus --epochs."""
+    """lerobot-train's configuration with deform-train's defaults, plus --epochs and --curves.*."""
 
     policy: DeformWMConfig | None = field(default_factory=DeformWMConfig)
     num_workers: int = 0
@@ -238,6 +238,7 @@ def curve_frames(curves: dict) -> str:
 def write_model_card(pretrained_dir: Path, cfg, curves: dict, facts: dict) -> Path:
     template = CARD_TEMPLATE.read_text() if CARD_TEMPLATE.is_file() else "# deform_wm\n\n{{config}}\n\n{{evaluation}}\n"
     p = cfg.policy
+
     def last(split: str, key: str) -> str:  # no points: the pass was skipped (or no val split)
         return f"{curves[split][-1][key]:.5f}" if curves[split] else "not computed"
     device = p.device or "cpu"
