@@ -135,7 +135,7 @@ def test_deform_train_writes_curves_and_card(tiny_real_export, tmp_path):
     assert [p["frames"] for p in fewer["train"]] == [9, 2, 2, 2, 2] and [p["frames"] for p in fewer["val"]] == [3, 2, 2, 2, 2]
     assert fewer["train"][:1] == resumed["train"][:1] and fewer["train"][3]["mse"] != resumed["train"][3]["mse"]
     card_path = out / "checkpoints" / "last" / "pretrained_model" / "README.md"
-    assert "scored on 2 train frames, 2 val frames (at most 2 per split" in card_path.read_text()
+    assert "scored on 2 train frames and 2 val frames, at most 2 per split, evenly spaced" in card_path.read_text()
     run([str(BIN / "deform-train"), f"--config_path={out / 'checkpoints/last/pretrained_model/train_config.json'}",
          "--resume=true", "--steps=15", "--curves.enable=false"], cwd=tmp_path)
     assert json.loads((out / "curves.json").read_text()) == fewer  # not recomputed, not overwritten

@@ -229,10 +229,10 @@ def curve_frames(curves: dict) -> str:
     points = {split: curves[split][-1] for split in ("train", "val") if curves[split]}
     if not points:
         return "not computed: `--curves.enable=false`"
-    scored = ", ".join(f"{p['frames']} {split} frames" if "frames" in p else f"all {split} frames"
-                       for split, p in points.items())
+    scored = " and ".join(f"{p['frames']} {split} frames" if "frames" in p else f"all {split} frames"
+                          for split, p in points.items())
     cap = curves.get("max_frames")
-    return f"the last checkpoint scored on {scored}" + (f" (at most {cap} per split, evenly spaced)" if cap else "")
+    return f"the last checkpoint scored on {scored}" + (f", at most {cap} per split, evenly spaced" if cap else "")
 
 
 def write_model_card(pretrained_dir: Path, cfg, curves: dict, facts: dict) -> Path:
