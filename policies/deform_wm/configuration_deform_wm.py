@@ -106,7 +106,7 @@ class DeformWMConfig(PreTrainedConfig):
     multistep_weight: float = 0.0
     # Noise injection (Sanchez-Gonzalez et al. 2020, "Learning to Simulate"): in training, Gaussian
     # noise of this std (latent units) on the dynamics' input latents after each window's first
-    # frame, the frames a plan's rollout feeds back from its own predictions; the target stays
+    # real frame, the frames a plan's rollout feeds back from its own predictions; the target stays
     # the clean next frame, so the model learns to correct errors like its own at no extra passes.
     dynamics_input_noise: float = 0.0
     # Ensemble of independently initialised dynamics sharing the encoder; the planning cost adds

@@ -256,6 +256,7 @@ def write_model_card(pretrained_dir: Path, cfg, curves: dict, facts: dict) -> Pa
         ("train episodes", len(cfg.dataset.episodes or [])),
         ("CEM", f"{p.cem_samples} samples x {p.cem_iterations} iterations, top-{p.cem_elites}, horizon {p.horizon}, "
                 f"{p.cem_cost_space} cost on {p.cem_cost_pool} x {p.cem_cost_pool} patch averages"
+                + (f" and {p.cem_cost_levels - 1} coarser levels" if p.cem_cost_levels > 1 else "")
                 + (f", first the {len(p.cem_prior_actions or [])} training grip sequences" if p.cem_prior else ""))])
     values = {"config": "| setting | value |\n|---|---|\n" + table, "final_train_mse": last("train", "mse"),
               "final_val_mse": last("val", "mse"), "final_val_copy_mse": last("val", "copy_mse"), "encoder": p.encoder, "repo_id": str(cfg.dataset.repo_id),
