@@ -348,13 +348,14 @@ class DeformWMPolicy(PreTrainedPolicy):
             grid = x.reshape(-1, side, side, d).permute(0, 3, 1, 2)
             return F.avg_pool2d(grid, k, ceil_mode=True).flatten(2).transpose(1, 2).reshape(*lead, -1, d)
 
+        decoded = (space or self.config.cem_cost_space) == "decoded"
         costs = []
         for k in (k0 * 2**level for level in range(n_levels)):
             diff = pool_windows(z, k) - pool_windows(z_goal, k) if k > 1 else z - z_goal
-            if (space or self.config.cem_cost_space) == "decoded":
+            if decoded:
                 diff = F.linear(diff, self.patch_decoder.weight.detach().float())
             costs.append(diff.pow(2).mean(dim=(-2, -1)))
-        return costs[0] if n_levels == 1 else torch.stack(costs).mean(0)
+        return torch.stack(costs).mean(0)
 
     def disagreement(self, z_members: Tensor) -> Tensor:
         """Ensemble spread of predicted latents (K, ..., N, D) -> (...): the variance over members,
