@@ -106,7 +106,8 @@ def test_deform_train_writes_curves_and_card(tiny_real_export, tmp_path):
     out = tmp_path / "dt"
     run([str(BIN / "deform-train"), f"--dataset.repo_id={repo_id}", f"--dataset.root={root}",
          "--dataset.video_backend=pyav", "--epochs=2", "--batch_size=4", "--num_workers=0", f"--output_dir={out}",
-         *TINY_FLAGS], cwd=tmp_path)  # cwd outside the repo: the console script must find everything
+         "--policy.multistep_weight=0.25", "--policy.dynamics_input_noise=0.125", *TINY_FLAGS],
+        cwd=tmp_path)  # cwd outside the repo: the console script must find everything
     curves = json.loads((out / "curves.json").read_text())
     assert curves["steps_per_epoch"] == 3  # train split: 3 episodes x 3 frames = 9 frames, batch 4
     # one checkpoint per epoch, the curves computed from them after training (epoch 0: the initial policy)
@@ -120,6 +121,9 @@ def test_deform_train_writes_curves_and_card(tiny_real_export, tmp_path):
     assert train_cfg["dataset"]["episodes"] == [0, 1, 2] and train_cfg["steps"] == 6
     card = (out / "checkpoints" / "last" / "pretrained_model" / "README.md").read_text()
     assert "{{evaluation}}" in card and f"{curves['val'][-1]['mse']:.5f}" in card and "| `depth` | `1` |" in card
+    # the training levers a reader needs to compare two cards (issue 11's), as they were set
+    assert "| `multistep_weight` | `0.25` |" in card and "| `dynamics_input_noise` | `0.125` |" in card
+    assert "| `ensemble_size` | `1` |" in card and "members' variance" not in card
     windows = json.loads((out / "checkpoints" / "last" / "pretrained_model" / "config.json").read_text())["cem_prior_actions"]
     assert f"latent cost on 2 x 2 patch averages, first the {len(windows)} training grip sequences" in card
     # resumed as with lerobot-train: lerobot's own train_config.json, and the curves grow by the new checkpoint
