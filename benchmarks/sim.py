@@ -3,9 +3,10 @@
 straightforward baseline (benchmarks/baseline_mpm.py) in the same run, seconds per grip,
 render ms per frame, the scene axis (B independent scenes in one set of kernels, as the oracle
 runs its candidates) per scene-particle at 10k and 3k particles, and the wall time of the full
-default export (skip with --skip_export, --skip_scenes).
+default export (skip with --skip_export, --skip_scenes). `--profile` prints instead each kernel's
+share of an env step and how busy the two threads keep the CPU while it runs.
 
-    .venv/bin/python benchmarks/sim.py [--skip_export] [--skip_scenes] [--repeats 3]
+    .venv/bin/python benchmarks/sim.py [--skip_export] [--skip_scenes] [--repeats 3] [--profile]
 """
 
 import argparse
@@ -65,6 +66,73 @@ def measure(threads: int, which: str, steps: int) -> dict:
     return out
 
 
+def profile_kernels(threads: int, steps: int) -> dict:
+    """Per kernel of env_step after a grip: ms per env step and the process's CPU time / wall time
+    while it runs (2.0: both threads busy throughout; 1.0: one). Each launch is timed alone
+    (ti.sync around it), so the totals are a little above env_step's."""
+    import taichi as ti
+
+    from deform_dataset.config import SimConfig
+    from deform_dataset.sim import PlasticineSim, init_taichi
+
+    init_taichi("cpu", threads)
+    cfg = SimConfig(num_threads=threads)
+    sim = PlasticineSim(cfg)
+    sim.grip([0.0, 0.0, 0.02, 0.3])  # compiles, and deforms the material
+    wall, cpu = {}, {}
+
+    def timed(name, kernel, *args):
+        ti.sync()
+        w, c = time.perf_counter(), time.process_time()
+        kernel(*args)
+        ti.sync()
+        wall[name] = wall.get(name, 0.0) + time.perf_counter() - w
+        cpu[name] = cpu.get(name, 0.0) + time.process_time() - c
+
+    for _ in range(steps):  # env_step's launches, one at a time
+        lo, hi = sim.active_box("")
+        tiles_per_colour = sim.sort_into_tiles()
+        timed("stress", sim.stress)
+        for s in range(cfg.substeps):
+            for colour, n_tiles in enumerate(tiles_per_colour):
+                if n_tiles:
+                    timed("p2g", sim.p2g, colour, n_tiles)
+            timed("grid_update", sim.grid_update, *lo.tolist(), *hi.tolist())
+            timed("g2p", sim.g2p, s < cfg.substeps - 1)
+    return {"threads": threads, "tiles_per_colour": tiles_per_colour,
+            "ms_per_env_step": {k: v / steps * 1e3 for k, v in wall.items()},
+            "cpu_per_wall": {k: cpu[k] / v for k, v in wall.items()}, "launch_length": launch_length()}
+
+
+def launch_length() -> dict:
+    """CPU time / wall of one pure-compute kernel (10k independent iterations, no memory traffic)
+    by its length: how long a launch must run before Taichi's second worker thread joins it."""
+    import taichi as ti
+
+    out = ti.field(ti.f32, 10_000)
+
+    @ti.kernel
+    def spin(n: ti.i32):
+        for i in out:
+            x = i * 1e-4
+            for _ in range(n):
+                x = ti.sin(x) * 1.0001 + 0.001
+            out[i] = x
+
+    res = {}
+    for n in (2, 20, 200, 2000):
+        spin(n)
+        ti.sync()
+        reps = max(3, 2000 // n)
+        w, c = time.perf_counter(), time.process_time()
+        for _ in range(reps):
+            spin(n)
+        ti.sync()
+        wall = (time.perf_counter() - w) / reps
+        res[f"{wall * 1e3:.2f} ms"] = (time.process_time() - c) / reps / wall
+    return res
+
+
 def measure_scenes(threads: int, n: int, grid: int, scenes: int, steps: int) -> dict:
     """us per scene-particle per substep, B scenes gripped at once (different random grips)."""
     import numpy as np
@@ -102,17 +170,33 @@ def main() -> None:
     ap.add_argument("--skip_scenes", action="store_true")
     ap.add_argument("--steps", type=int, default=10, help="env steps (x20 substeps) per timing")
     ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--profile", action="store_true", help="only the per-kernel times and CPU use at 1 and 2 "
+                    "threads (one scene, after a grip), --repeats times")
     ap.add_argument("--child", nargs=3)
     args = ap.parse_args()
     if args.child:
         which, threads, steps = args.child
-        if which.startswith("scenes:"):  # scenes:N:GRID:B
+        if which == "profile":
+            print(json.dumps(profile_kernels(int(threads), int(steps))))
+        elif which.startswith("scenes:"):  # scenes:N:GRID:B
             n, grid, scenes = map(int, which.split(":")[1:])
             print(json.dumps(measure_scenes(int(threads), n, grid, scenes, int(steps))))
         else:
             print(json.dumps(measure(int(threads), which, int(steps))))
         return
     print(f"machine: {os.cpu_count()} cores; default config: 10,000 particles, 64^3 grid, 20 substeps/step")
+    if args.profile:
+        print(f"\n{'kernel':<14}{'threads':>8}{'ms per env step':>18}{'CPU time / wall':>18}")
+        for rep in range(args.repeats):
+            for threads in (1, 2):
+                r = run_child(threads, "profile", args.steps)
+                for k, ms in r["ms_per_env_step"].items():
+                    print(f"{k:<14}{threads:>8}{ms:>18.1f}{r['cpu_per_wall'][k]:>18.2f}")
+                print(f"{'total':<14}{threads:>8}{sum(r['ms_per_env_step'].values()):>18.1f}"
+                      f"    tiles per colour {r['tiles_per_colour']}")
+                print(f"  a pure-compute kernel, CPU time / wall by launch length: "
+                      + ", ".join(f"{k} {v:.2f}" for k, v in r["launch_length"].items()))
+        return
     rows = {}
     for rep in range(args.repeats):  # interleaved, so load changes hit both implementations alike
         for threads in (1, 2):
