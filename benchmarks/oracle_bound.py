@@ -36,7 +36,8 @@ from latent_cost_alignment import views  # benchmarks/ is the script's folder, s
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("goals", nargs="+")
-    ap.add_argument("--num", type=int, default=5, help="first NUM goals of each set")
+    ap.add_argument("--num", type=int, default=5, help="NUM goals of each set, from --start")
+    ap.add_argument("--start", type=int, default=0, help="the first goal's position in each set")
     ap.add_argument("--horizon", type=int, default=3)
     ap.add_argument("--samples", type=int, default=16)
     ap.add_argument("--iterations", type=int, default=5)
@@ -69,7 +70,7 @@ def main() -> None:
             sim = oracle_sim(st.sim, st.grip, st.render, args)
             viewer = PlasticineSim(st.sim, st.grip, st.render) if a.height_cost else None  # renders the goals
         rows = results.setdefault(str(folder), {})
-        for g in gs.goals[: a.num]:
+        for g in gs.goals[a.start: a.start + a.num]:
             if str(g.index) in rows:
                 continue
             sim.reset()
