@@ -27,6 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
+from eval.goals import SUITE_NAMES, goal_suite
+
 METRIC = "chamfer_l2"
 _SEED = re.compile(r"_s(eed)?\d+$")
 
@@ -127,8 +129,19 @@ def from_oracle_bound(data: dict) -> list[dict]:
         meta = json.loads((Path(folder) / "goals.json").read_text())
         per_goal = [{"seed": r["seed"], METRIC: r["oracle_chamfer_l2"]} for r in rows.values()]
         out.append({"goal_set": {"seeds": [r["seed"] for r in rows.values()], "min_grips": meta["min_grips"],
-                                 "max_grips": meta["max_grips"]}, "methods": {"oracle": {"per_goal": per_goal}}})
+                                 "max_grips": meta["max_grips"], "suite": suite_of(meta)},
+                    "methods": {"oracle": {"per_goal": per_goal}}})
     return out
+
+
+def suite_of(goal_set_meta: dict) -> str | None:
+    """The suite a saved goal set was made as (goals.json keeps its seed base and grip counts, not
+    the suite's name), so the oracle's rows join deform-eval's results of the same suite."""
+    for name in SUITE_NAMES:
+        s = goal_suite(name, horizon=goal_set_meta["max_grips"])
+        if (s.seed_base, s.min_grips, s.max_grips) == tuple(goal_set_meta[k] for k in ("seed_base", "min_grips", "max_grips")):
+            return name
+    return None
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -1,5 +1,11 @@
-"""eval.seeds: mean and std over training seeds, grouped by encoder, and the quality bar line."""
+"""eval.seeds: mean and std over training seeds, grouped by encoder, and the quality bar line;
+eval.quality: the oracle's own JSON joins the suite it was run on."""
 
+import contextlib
+import io
+import json
+
+from eval.quality import main as quality_main
 from eval.seeds import seeds_table
 
 
@@ -23,3 +29,28 @@ def test_missing_the_bar_is_said():
     table = seeds_table(results)
     assert "(mean-L2): 0.800 (misses the bar of <= 0.5)\n" in table  # no noop: no noop ratio
     assert "(squared, the paper's form): 0.640 (misses the bar" in table
+
+
+def test_oracle_bound_json_joins_the_suite_it_was_run_on(tmp_path):
+    """benchmarks/oracle_bound.py's JSON names goal folders, whose goals.json keeps the seed base and grip
+    counts but not the suite's name: its oracle must land in deform-eval's suite of the same goals."""
+    goals = tmp_path / "goals"
+    goals.mkdir()
+    (goals / "goals.json").write_text(json.dumps({"seed_base": 3_000_000, "min_grips": 3, "max_grips": 3}))
+    oracle = tmp_path / "oracle.json"
+    oracle.write_text(json.dumps({"budget": {"samples": 16}, "cost": "chamfer_l2", str(goals): {
+        "0": {"seed": 3_000_000, "oracle_chamfer_l2": 0.010}, "1": {"seed": 3_000_001, "oracle_chamfer_l2": 0.030}}}))
+    seeds = [3_000_000, 3_000_001, 3_000_002]
+
+    def per_goal(cds):
+        return {"per_goal": [{"seed": s, "chamfer_l2": cd} for s, cd in zip(seeds, cds, strict=True)]}
+    results = tmp_path / "results.json"
+    results.write_text(json.dumps({"goal_set": {"seeds": seeds, "min_grips": 3, "max_grips": 3, "suite": "in_horizon"},
+                                   "methods": {"noop": per_goal([0.04, 0.04, 0.04]),
+                                               "deform_wm[learned]@a_s0": per_goal([0.02, 0.04, 0.01])}}))
+    with contextlib.redirect_stdout(io.StringIO()) as out:
+        quality_main([str(results), str(oracle)])
+    table = out.getvalue()
+    assert "### suite in_horizon (3 goals)" in table and "grips" not in table  # one suite, not a "3-3 grips" one
+    row = next(line for line in table.splitlines() if line.startswith("| deform_wm[learned]@a"))
+    assert "| 1.500 (2 goals) |" in row  # (0.02 + 0.04) / (0.010 + 0.030) on the oracle's 2 goals
