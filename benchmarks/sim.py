@@ -81,24 +81,21 @@ def profile_kernels(threads: int, steps: int) -> dict:
     sim.grip([0.0, 0.0, 0.02, 0.3])  # compiles, and deforms the material
     wall, cpu = {}, {}
 
-    def timed(name, kernel, *args):
-        ti.sync()
-        w, c = time.perf_counter(), time.process_time()
-        kernel(*args)
-        ti.sync()
-        wall[name] = wall.get(name, 0.0) + time.perf_counter() - w
-        cpu[name] = cpu.get(name, 0.0) + time.process_time() - c
+    def timed(name, kernel):
+        def run(*args):
+            ti.sync()
+            w, c = time.perf_counter(), time.process_time()
+            kernel(*args)
+            ti.sync()
+            wall[name] = wall.get(name, 0.0) + time.perf_counter() - w
+            cpu[name] = cpu.get(name, 0.0) + time.process_time() - c
+        return run
 
-    for _ in range(steps):  # env_step's launches, one at a time
-        lo, hi = sim.active_box("")
-        tiles_per_colour = sim.sort_into_tiles()
-        timed("stress", sim.stress)
-        for s in range(cfg.substeps):
-            for colour, n_tiles in enumerate(tiles_per_colour):
-                if n_tiles:
-                    timed("p2g", sim.p2g, colour, n_tiles)
-            timed("grid_update", sim.grid_update, *lo.tolist(), *hi.tolist())
-            timed("g2p", sim.g2p, s < cfg.substeps - 1)
+    for name in ("stress", "p2g", "grid_update", "g2p"):  # env_step itself, each launch timed alone
+        setattr(sim, name, timed(name, getattr(sim, name)))
+    for _ in range(steps):
+        sim.env_step()
+    tiles_per_colour = [int(n) for n in (sim.tile_count.to_numpy() > 0).sum(1)]
     return {"threads": threads, "tiles_per_colour": tiles_per_colour,
             "ms_per_env_step": {k: v / steps * 1e3 for k, v in wall.items()},
             "cpu_per_wall": {k: cpu[k] / v for k, v in wall.items()}, "launch_length": launch_length()}
