@@ -231,11 +231,12 @@ def main() -> None:
     if not args.skip_export:
         out = Path(tempfile.mkdtemp()) / "bench_export"
         t = time.time()
-        subprocess.run([str(Path(sys.executable).with_name("deform-export")), f"--root={out}", "--workers=2"],
-                       check=True, env={**os.environ, "HF_HUB_OFFLINE": "1", "SVT_LOG": "1"},
-                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        done = subprocess.run([str(Path(sys.executable).with_name("deform-export")), f"--root={out}", "--workers=2"],
+                              check=True, env={**os.environ, "HF_HUB_OFFLINE": "1", "SVT_LOG": "1"},
+                              stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
         print(f"full default export (60 episodes x 3 grips, both datasets, videos, particles, --workers=2): "
               f"{time.time() - t:.0f} s")
+        print("  " + next(line.strip() for line in done.stdout.splitlines() if line.strip().startswith("simulate ")))
         shutil.rmtree(out.parent)
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -64,11 +65,22 @@ class Episode:
 
 
 def simulate_episode(sim: PlasticineSim, seed: int, grips: int, render: RenderConfig,
-                     actions: np.ndarray | None = None, where: str = "episode") -> Episode:
-    """Reset the cube and apply `grips` grips drawn from the seed (or the given actions)."""
+                     actions: np.ndarray | None = None, where: str = "episode",
+                     clock: dict[str, float] | None = None) -> Episode:
+    """Reset the cube and apply `grips` grips drawn from the seed (or the given actions).
+    `clock`, if given, gets the seconds spent rendering added to its "render_s"."""
     rng = np.random.default_rng(seed)
+    clock = {} if clock is None else clock
+    clock.setdefault("render_s", 0.0)
+
+    def image() -> np.ndarray:
+        t = time.perf_counter()
+        out = downsample(sim.render(), render.out_size)
+        clock["render_s"] += time.perf_counter() - t
+        return out
+
     sim.reset()
-    images = [downsample(sim.render(), render.out_size)]
+    images = [image()]
     states = [sim.gripper_state()]
     particles = [sim.particles()]
     grip_frames, applied = [0], []
@@ -76,7 +88,7 @@ def simulate_episode(sim: PlasticineSim, seed: int, grips: int, render: RenderCo
         action = GripAction.from_array(actions[g]) if actions is not None else sample_grip(rng, sim.grip_cfg)
 
         def record(step: int) -> None:
-            images.append(downsample(sim.render(), render.out_size))
+            images.append(image())
             states.append(sim.gripper_state())
 
         sim.grip(action, on_step=record, where=f"{where} (seed {seed}) grip {g}")

@@ -117,9 +117,11 @@ def features(cfg: ExportConfig, action_names: list[str]) -> dict:
 _SIM: tuple = (None, None)  # (the settings it was built for, the simulator)
 
 
-def _simulate(args: tuple[ExportConfig, int, Path]) -> int:
+def _simulate(args: tuple[ExportConfig, int, Path]) -> dict[str, float]:
+    """Simulate one episode into the cache; returns its seconds of physics and of rendering."""
     global _SIM
     cfg, index, path = args
+    start = time.perf_counter()
     from deform_dataset.episodes import simulate_episode
     from deform_dataset.sim import PlasticineSim
 
@@ -127,7 +129,9 @@ def _simulate(args: tuple[ExportConfig, int, Path]) -> int:
     settings = (cfg.sim, cfg.grip, cfg.render)
     if _SIM[0] != settings:
         _SIM = (settings, PlasticineSim(cfg.sim, cfg.grip, cfg.render))
-    episode = simulate_episode(_SIM[1], cfg.seed + index, cfg.grips, cfg.render, where=f"episode {index}")
+    clock = {"render_s": 0.0}
+    episode = simulate_episode(_SIM[1], cfg.seed + index, cfg.grips, cfg.render, where=f"episode {index}", clock=clock)
+    physics_s = time.perf_counter() - start - clock["render_s"]  # includes building the simulator once
     tmp = path.with_suffix(".tmp.npz")
     try:
         np.savez(tmp, **episode.arrays())
@@ -135,31 +139,41 @@ def _simulate(args: tuple[ExportConfig, int, Path]) -> int:
         tmp.unlink(missing_ok=True)  # a full disk or Ctrl-C mid-write leaves no partial file
         raise
     os.replace(tmp, path)  # a cached episode is complete or absent
-    return index
+    return {"physics_s": physics_s, "render_s": clock["render_s"]}
 
 
-def simulate_all(cfg: ExportConfig, cache: Path) -> None:
+def simulate_all(cfg: ExportConfig, cache: Path) -> dict[str, float]:
+    """Simulate the episodes the cache lacks. Returns the stage's wall time and, summed over the
+    episodes simulated here (not over Ray's), the seconds of physics and of rendering."""
+    start, spent = time.perf_counter(), {"physics_s": 0.0, "render_s": 0.0}
     todo = [i for i in range(cfg.episodes) if not episode_file(cache, i).exists()]
     if len(todo) < cfg.episodes:
         print(f"resuming: {cfg.episodes - len(todo)} of {cfg.episodes} episodes already simulated in {cache}", file=sys.stderr)
     jobs = [(cfg, i, episode_file(cache, i)) for i in todo]
     bar = tqdm(total=len(jobs), desc="simulating episodes", unit="ep")
+
+    def done(seconds: dict[str, float] | None = None) -> None:
+        for k, v in (seconds or {}).items():
+            spent[k] += v
+        bar.update()
+
     if cfg.executor == "ray" and jobs:
         from deform_dataset.distributed import simulate_on_ray
 
-        simulate_on_ray(cfg, jobs, bar.update)
+        simulate_on_ray(cfg, jobs, done)
+        spent = {"physics_s": None, "render_s": None}  # spent in Ray's workers, not measured here
     elif cfg.workers == 1 or len(jobs) <= 1:
         for job in jobs:
-            _simulate(job)
-            bar.update()
+            done(_simulate(job))
     else:
         # spawn: Taichi's runtime does not survive fork; each worker compiles once (offline cache).
         sim_cfg = dataclasses.replace(cfg.sim, num_threads=cfg.sim.num_threads or 1)
         jobs = [(dataclasses.replace(cfg, sim=sim_cfg), i, p) for _, i, p in jobs]
         with mp.get_context("spawn").Pool(min(cfg.workers, len(jobs))) as pool:
-            for _ in pool.imap_unordered(_simulate, jobs):
-                bar.update()
+            for seconds in pool.imap_unordered(_simulate, jobs):
+                done(seconds)
     bar.close()
+    return {"simulate_wall_s": time.perf_counter() - start, **spent}
 
 
 # ---- writing ------------------------------------------------------------------------------------
@@ -182,10 +196,13 @@ def write_datasets(cfg: ExportConfig, cache: Path, grip_root: Path, frames_root:
                                           robot_type="two_finger_gripper", rgb_encoder=encoder,
                                           streaming_encoding=True)
     (grip_root / "particles").mkdir()
-    n_frames = 0
+    n_frames, start, encode_s = 0, time.perf_counter(), 0.0
     for i in tqdm(range(cfg.episodes), desc="writing LeRobot datasets", unit="ep"):
         with np.load(episode_file(cache, i)) as a:
             ep = Episode.from_arrays(a)
+        # LeRobot encodes the video in its own threads while frames are added; save_episode waits
+        # for them, so this is the encoding (plus the episode's parquet rows, small beside it).
+        t = time.perf_counter()
         for img, state, action in zip(ep.grip_images, ep.grip_states, ep.grip_level_actions):
             grip_ds.add_frame({IMAGE_KEY: img, "observation.state": state, "action": action, "task": TASK})
         grip_ds.save_episode()
@@ -194,6 +211,7 @@ def write_datasets(cfg: ExportConfig, cache: Path, grip_root: Path, frames_root:
                 frames_ds.add_frame({IMAGE_KEY: img, "observation.state": state, "action": action, "task": TASK})
             frames_ds.save_episode()
             n_frames += len(ep.frame_images)
+        encode_s += time.perf_counter() - t
         np.savez(episode_file(grip_root / "particles", i), positions=ep.particles, actions=ep.grip_actions)
     for ds, root in ((grip_ds, grip_root), (frames_ds, frames_root)):
         if ds is None:
@@ -208,7 +226,8 @@ def write_datasets(cfg: ExportConfig, cache: Path, grip_root: Path, frames_root:
     sim_meta = {"export": cfg.fingerprint(), "camera": camera_geometry(cfg.render), "episodes": cfg.episodes, "splits": splits(cfg),
                 "dt": cfg.sim.resolved_dt, "dt_limit": cfg.sim.dt_limit}
     (grip_root / SIM_META).write_text(json.dumps(sim_meta, indent=2))
-    return {"grip_frames": cfg.episodes * (cfg.grips + 1), "control_frames": n_frames}
+    return {"grip_frames": cfg.episodes * (cfg.grips + 1), "control_frames": n_frames,
+            "encode_s": encode_s, "write_s": time.perf_counter() - start - encode_s}
 
 
 def write_card(cfg: ExportConfig, root: Path, counts: dict, command: str) -> None:
@@ -283,7 +302,7 @@ def export(cfg: ExportConfig, command: str = "deform-export") -> dict:
         # Library chatter (SVT-AV1, FFmpeg, Taichi, HF datasets) goes to a log kept with the staging
         # folder on failure; the terminal shows one progress bar per stage.
         with chatter_to(staging / "export.log"):
-            simulate_all(cfg, cache)
+            simulated = simulate_all(cfg, cache)
             for stale in (grip_out, frames_out):  # a previous write that did not finish: redo it
                 if stale.exists():
                     shutil.rmtree(stale)
@@ -310,8 +329,20 @@ def export(cfg: ExportConfig, command: str = "deform-export") -> dict:
         os.replace(out, target)
     shutil.rmtree(staging)
     summary = {"root": str(cfg.root), "frames_root": str(cfg.frames_root) if cfg.frames else None,
-               "episodes": cfg.episodes, **counts, "wall_time_s": round(time.time() - start, 1)}
+               "episodes": cfg.episodes, "grip_frames": counts["grip_frames"], "control_frames": counts["control_frames"],
+               "wall_time_s": round(time.time() - start, 1),
+               "stages_s": {**simulated, "encode_s": counts["encode_s"], "write_s": counts["write_s"]}}
     return summary
+
+
+def stage_line(stages: dict, workers: int | None) -> str:
+    """Where the time went: the simulation stage's wall time and, summed over its workers, their
+    physics and rendering seconds; then the writing stage's encoding and the rest."""
+    line = f"simulate {stages['simulate_wall_s']:.0f} s"
+    if stages.get("physics_s") is not None:
+        line += (f" (over {workers} worker{'s' if workers != 1 else ''}: physics {stages['physics_s']:.0f} s, "
+                 f"render {stages['render_s']:.0f} s)")
+    return line + f"; encode {stages['encode_s']:.0f} s; write {stages['write_s']:.0f} s"
 
 
 def main() -> None:
@@ -328,6 +359,7 @@ def _main(argv: list[str]) -> None:
     command = " ".join(["deform-export", *argv])
     summary = export(cfg, command)
     print(f"\nexported {summary['episodes']} episodes in {summary['wall_time_s']} s")
+    print("  " + stage_line(summary["stages_s"], cfg.workers if cfg.executor == "local" else None))
     print(f"  grip-level dataset:   {summary['root']} ({summary['grip_frames']} frames)")
     if summary["frames_root"]:
         print(f"  control-rate dataset: {summary['frames_root']} ({summary['control_frames']} frames)")

@@ -60,6 +60,20 @@ def test_grip_level_dataset_round_trip_with_history(exported):
     assert (grip_img - frame_img).abs().mean() < 0.02  # equal up to video compression
 
 
+def test_export_reports_where_its_time_went(exported):
+    from deform_dataset.export import stage_line
+
+    _, summary = exported
+    st = summary["stages_s"]
+    assert st["physics_s"] > 0 and st["render_s"] > 0 and st["encode_s"] > 0 and st["write_s"] > 0
+    # One worker: its physics and rendering happen inside the simulation stage, and the stages in the export.
+    assert st["physics_s"] + st["render_s"] <= st["simulate_wall_s"]
+    assert st["simulate_wall_s"] + st["encode_s"] + st["write_s"] <= summary["wall_time_s"] + 0.1
+    line = stage_line(st, 1)
+    assert line.startswith(f"simulate {st['simulate_wall_s']:.0f} s (over 1 worker: physics") and "encode" in line
+    assert "physics" not in stage_line({**st, "physics_s": None, "render_s": None}, None)  # Ray: not measured
+
+
 def test_card_and_simulator_metadata(exported):
     cfg, _ = exported
     card = (cfg.root / "README.md").read_text()
