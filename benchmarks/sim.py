@@ -67,7 +67,7 @@ def measure(threads: int, which: str, steps: int) -> dict:
 
 
 def profile_kernels(threads: int, steps: int) -> dict:
-    """Per kernel of env_step after a grip: ms per env step and the process's CPU time / wall time
+    """Per kernel (and host-side step) of env_step after a grip: ms per env step and the process's CPU time / wall time
     while it runs (2.0: both threads busy throughout; 1.0: one). Each launch is timed alone
     (ti.sync around it), so the totals are a little above env_step's."""
     import taichi as ti
@@ -85,13 +85,16 @@ def profile_kernels(threads: int, steps: int) -> dict:
         def run(*args):
             ti.sync()
             w, c = time.perf_counter(), time.process_time()
-            kernel(*args)
+            out = kernel(*args)
             ti.sync()
             wall[name] = wall.get(name, 0.0) + time.perf_counter() - w
             cpu[name] = cpu.get(name, 0.0) + time.process_time() - c
+            return out
         return run
 
-    for name in ("stress", "p2g", "grid_update", "g2p"):  # env_step itself, each launch timed alone
+    # env_step itself, each launch timed alone; active_box (bounds kernel + NaN / escape check) and
+    # sort_into_tiles (numpy counting sort + uploads) are its host-side work
+    for name in ("active_box", "sort_into_tiles", "stress", "p2g", "grid_update", "g2p"):
         setattr(sim, name, timed(name, getattr(sim, name)))
     for _ in range(steps):
         sim.env_step()
@@ -183,13 +186,13 @@ def main() -> None:
         return
     print(f"machine: {os.cpu_count()} cores; default config: 10,000 particles, 64^3 grid, 20 substeps/step")
     if args.profile:
-        print(f"\n{'kernel':<14}{'threads':>8}{'ms per env step':>18}{'CPU time / wall':>18}")
+        print(f"\n{'kernel':<16}{'threads':>8}{'ms per env step':>18}{'CPU time / wall':>18}")
         for rep in range(args.repeats):
             for threads in (1, 2):
                 r = run_child(threads, "profile", args.steps)
                 for k, ms in r["ms_per_env_step"].items():
-                    print(f"{k:<14}{threads:>8}{ms:>18.1f}{r['cpu_per_wall'][k]:>18.2f}")
-                print(f"{'total':<14}{threads:>8}{sum(r['ms_per_env_step'].values()):>18.1f}"
+                    print(f"{k:<16}{threads:>8}{ms:>18.1f}{r['cpu_per_wall'][k]:>18.2f}")
+                print(f"{'total':<16}{threads:>8}{sum(r['ms_per_env_step'].values()):>18.1f}"
                       f"    tiles per colour {r['tiles_per_colour']}")
                 print(f"  a pure-compute kernel, CPU time / wall by launch length: "
                       + ", ".join(f"{k} {v:.2f}" for k, v in r["launch_length"].items()))
