@@ -13,7 +13,10 @@ cost (policy.latent_cost) of their true rendered images instead of the Chamfer d
 perfect dynamics and the model's cost. Set beside the Chamfer oracle and the model, it splits the
 model's gap into what the cost (the encoder and a top-down image) loses and what the dynamics loses.
 `--image_cost` and `--height_cost` score by the true images' RGB or height-map MSE to the goal's:
-what a top-down colour or depth camera can tell with perfect dynamics.
+what a top-down colour or depth camera can tell with perfect dynamics. `--prior DATASET` scores the
+dataset's train-split grip windows before CEM's first iteration, as the world model's planner does
+with `policy.cem_prior` (the model's own search, with perfect dynamics); one `--out` file holds one
+budget and cost (a different one is refused).
 """
 
 from __future__ import annotations
@@ -27,7 +30,7 @@ from pathlib import Path
 from deform_dataset.sim import PlasticineSim
 from eval.goals import GoalSet
 from eval.metrics import chamfer_both
-from eval.oracle import OracleArgs, execute_batched, oracle_plan, oracle_sim
+from eval.oracle import OracleArgs, execute_batched, oracle_plan, oracle_prior, oracle_sim
 from eval.rollout import clip_to_workspace
 from eval.settings import load_settings
 from latent_cost_alignment import views  # benchmarks/ is the script's folder, so on sys.path
@@ -50,18 +53,27 @@ def main() -> None:
                     "candidates to the goal image (224 px, the metric's): what the top-down image alone can tell")
     ap.add_argument("--height_cost", action="store_true", help="score by the MSE of the renderer's height map "
                     "(224 px) to the goal's: what a top-down depth camera could tell")
+    ap.add_argument("--prior", metavar="DATASET", help="score this deform-export dataset's train-split grip "
+                    "windows first, as the world model's planner does with policy.cem_prior")
     ap.add_argument("--out", default="outputs/oracle.json")
     a = ap.parse_args()
     if sum([a.image_cost, a.height_cost, bool(a.latent_cost)]) > 1:
         ap.error("--image_cost, --height_cost and --latent_cost: choose one cost")
     policy = latent_policy(a.latent_cost) if a.latent_cost else None
-    args = OracleArgs(enabled=True, samples=a.samples, iterations=a.iterations, elites=a.elites, scenes=a.scenes)
+    args = OracleArgs(enabled=True, samples=a.samples, iterations=a.iterations, elites=a.elites, scenes=a.scenes,
+                      prior=a.prior)
+    prior = oracle_prior(args, a.horizon)
     out = Path(a.out)
     results = json.loads(out.read_text()) if out.is_file() else {}
     machine = f"{platform.processor() or platform.machine()}, {a.threads} Taichi thread(s), {args.scenes} scenes"
-    results["budget"] = {"samples": a.samples, "iterations": a.iterations, "elites": a.elites, "horizon": a.horizon}
-    results["cost"] = (f"latent cost of {a.latent_cost}" if policy else "image_mse" if a.image_cost else
-                       "height_mse" if a.height_cost else "chamfer_l2")
+    budget = {"samples": a.samples, "iterations": a.iterations, "elites": a.elites, "horizon": a.horizon} | (
+        {"prior": a.prior, "prior_windows": len(prior)} if prior is not None else {})
+    cost_name = (f"latent cost of {a.latent_cost}" if policy else "image_mse" if a.image_cost else
+                 "height_mse" if a.height_cost else "chamfer_l2")
+    for key, value in (("budget", budget), ("cost", cost_name)):  # one file, one search
+        if results.get(key, value) != value:
+            raise SystemExit(f"{out} holds goals planned with {key} {results[key]}, not {value}: choose another --out")
+    results["budget"], results["cost"] = budget, cost_name
     sim = viewer = None
     for folder in a.goals:
         gs = GoalSet.load(folder)
@@ -80,7 +92,7 @@ def main() -> None:
             cost = (latent_batch_cost(policy, g.image_224, st.render.out_size) if policy is not None else
                     image_batch_cost(g.image_224) if a.image_cost else
                     height_batch_cost(views(viewer, g.particles, g.image_224.shape[0])[1]) if a.height_cost else None)
-            res = oracle_plan(sim, start, g.particles, a.horizon, args, batch_cost=cost)
+            res = oracle_plan(sim, start, g.particles, a.horizon, args, batch_cost=cost, prior=prior)
             if cost is not None:  # scored by another cost: measure the plan's Chamfer distance
                 plan = [clip_to_workspace(x, sim.grip_cfg) for x in res["actions"]]
                 res["search_cost"], res["cost"] = res["cost"], chamfer_both(

@@ -43,7 +43,7 @@ from eval.cards import update_model_card
 from eval.executors import make_executor
 from eval.goals import GOAL_DEFAULTS, SUITE_NAMES, GoalSet, action_array, goal_suite, make_goal_set, plain_dict
 from eval.metrics import SHAPE_METRICS
-from eval.oracle import OracleArgs, oracle_plan, oracle_sim
+from eval.oracle import OracleArgs, oracle_plan, oracle_prior, oracle_sim
 from eval.rollout import GripExecutor, Rollout, score
 from eval.settings import GripOverrides, RenderOverrides, SimOverrides, SimSettings, given, load_settings
 from policies import cli
@@ -517,10 +517,11 @@ def oracle_method(args: OracleArgs) -> Method:
         runs = []
         ex = executor.sim
         search = oracle_sim(ex.cfg, ex.grip_cfg, ex.renderer.cfg, args)  # candidates in batches; plans run on `ex`
+        prior = oracle_prior(args, s.horizon)
         for g in goal_set.goals:
             executor.start()
             t0 = time.perf_counter()
-            res = oracle_plan(search, ex.snapshot(), g.particles, s.horizon, args)
+            res = oracle_plan(search, ex.snapshot(), g.particles, s.horizon, args, prior=prior)
             runs.append(GoalRun(executor.run(res["actions"], where=f"oracle, goal {g.index}"),
                                 time.perf_counter() - t0, plans=[(1, res["cem_costs"])]))
             s.progress()
@@ -528,7 +529,7 @@ def oracle_method(args: OracleArgs) -> Method:
 
     return Method("oracle", run, {"kind": "oracle", "cem": {"samples": args.samples, "iterations": args.iterations,
                                                             "elites": args.elites, "seed": args.seed},
-                                             "scenes": min(args.scenes, args.samples)})
+                                             "scenes": min(args.scenes, args.samples), "prior": args.prior})
 
 
 def baselines(random_draws: int) -> list[Method]:

@@ -16,6 +16,7 @@ result is bit-identical to simulating it alone, so batching changes the time, no
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -33,6 +34,9 @@ class OracleArgs:
     elites: int = 4
     seed: int = 0
     scenes: int = 16  # candidates simulated at once (a scene axis in the kernels); <= samples is used
+    # A deform-export dataset whose train-split grip windows are scored first, as policy.cem_prior
+    # does for the world model: the bound of a planner with the data prior (+ P x horizon grips).
+    prior: str | None = None
 
     def validate(self) -> None:
         for name in ("samples", "iterations", "elites", "scenes"):
@@ -40,6 +44,9 @@ class OracleArgs:
                 raise ValueError(f"--oracle.{name}={getattr(self, name)}: expected >= 1")
         if self.elites > self.samples:
             raise ValueError(f"--oracle.elites={self.elites}: expected <= --oracle.samples={self.samples}")
+        if self.prior is not None and not (Path(self.prior) / "meta" / "info.json").is_file():
+            raise FileNotFoundError(f"--oracle.prior={self.prior}: not a LeRobot dataset (no meta/info.json); "
+                                    "expected a deform-export dataset, whose train-split grips are proposed")
 
 
 def search_box(grip_cfg) -> tuple[np.ndarray, np.ndarray]:
@@ -81,17 +88,37 @@ def execute_batched(sim, start, plans, where: str = "", on_batch=None) -> list[n
     return ends
 
 
+def oracle_prior(args: OracleArgs, horizon: int) -> np.ndarray | None:
+    """(P, horizon, 4) world-unit grip windows of --oracle.prior's train split, or None."""
+    if args.prior is None:
+        return None
+    from policies.deform_wm.action_prior import grip_windows
+
+    return np.asarray(grip_windows(args.prior, None, horizon), dtype=np.float64)
+
+
 def oracle_plan(sim, start, goal_particles: np.ndarray, horizon: int, args: OracleArgs, progress=None,
-                batch_cost=None) -> dict:
+                batch_cost=None, prior: np.ndarray | None = None) -> dict:
     """CEM over `horizon` grips from the simulator snapshot `start` toward `goal_particles`,
     simulating `sim.scenes` candidates at a time. Returns {"actions" (T, 4) float64, "cost"
     (chamfer_l2 of the executed best plan), "cem_costs" (iterations,) best cost per iteration,
     "grips_simulated"}. batch_cost(sim, n) -> n costs replaces the Chamfer distance: it scores the
     first n scenes right after each batch (e.g. a world model's latent cost of their rendered
-    images: CEM with perfect dynamics and the model's cost); "cost" is then that cost."""
+    images: CEM with perfect dynamics and the model's cost); "cost" is then that cost.
+    prior: (P, horizon, 4) grip sequences (world units, inside the search box) scored before the
+    first iteration; CEM starts at their elites (cem_plan's prior)."""
     args.validate()
     lo, hi = search_box(sim.grip_cfg)
     simulated = 0
+    if prior is not None:
+        prior = np.asarray(prior, dtype=np.float64)
+        if prior.ndim != 3 or prior.shape[1:] != (horizon, 4) or len(prior) < 1:
+            raise ValueError(f"oracle prior of shape {prior.shape}: expected (>= 1, horizon={horizon}, 4)")
+        outside = np.argwhere((prior < lo - 1e-6) | (prior > hi + 1e-6))
+        if len(outside):
+            k, t, i = outside[0]
+            raise ValueError(f"oracle prior window {k} grip {t}: {'xyzr'[i]}={prior[k, t, i]:.4f} outside the search "
+                             f"box [{lo[i]:.4f}, {hi[i]:.4f}] (the goals' grip settings); {len(outside)} values outside")
 
     def to_world(normalised: torch.Tensor) -> np.ndarray:
         return lo + (normalised.double().numpy() + 1) / 2 * (hi - lo)
@@ -114,8 +141,9 @@ def oracle_plan(sim, start, goal_particles: np.ndarray, horizon: int, args: Orac
         return torch.tensor(scored, dtype=torch.float64)[None]
 
     gen = torch.Generator().manual_seed(args.seed)
+    proposals = None if prior is None else torch.from_numpy(2 * (prior - lo) / (hi - lo) - 1)[None]
     res = cem_plan(cost_fn, 1, horizon, 4, samples=args.samples, iterations=args.iterations, elites=args.elites,
-                   generator=gen)
+                   generator=gen, prior=proposals)
     sim.restore(start)
     return {"actions": to_world(res.best_actions[0]), "cost": float(res.best_cost[0]),
             "cem_costs": res.iteration_costs[0].numpy(), "grips_simulated": simulated}

@@ -165,6 +165,16 @@ def test_oracle_lands_far_closer_than_noop_and_reports_the_executed_cost():
     np.testing.assert_array_equal(again["actions"], out["actions"])
     assert again["cost"] == out["cost"]
 
+    # --oracle.prior: proposals scored first (here the goal's own grip and the plan above), CEM from their elites
+    truth = goals.goals[0].actions.astype(np.float64)
+    primed = oracle_plan(search, start, goal, 1, args, prior=np.stack([out["actions"], truth]))
+    assert primed["grips_simulated"] == 12 * 3 + 2
+    assert primed["cost"] < 0.01 * noop  # the goal's own grip lands on the goal (up to float32 round trips)
+    with pytest.raises(ValueError, match="prior window 1 grip 0: z=.* outside the search box"):
+        oracle_plan(search, start, goal, 1, args, prior=np.stack([truth, truth + [0.0, 0.0, 1.0, 0.0]]))
+    with pytest.raises(FileNotFoundError, match="--oracle.prior=.*nowhere: not a LeRobot dataset"):
+        OracleArgs(prior="/nowhere").validate()
+
 
 def test_collect_appends_executed_plans_as_lerobot_episodes_training_reads(tiny_real_export, tmp_path):
     import json
