@@ -335,13 +335,12 @@ def export(cfg: ExportConfig, command: str = "deform-export") -> dict:
     return summary
 
 
-def stage_line(stages: dict, workers: int | None) -> str:
+def stage_line(stages: dict) -> str:
     """Where the time went: the simulation stage's wall time and, summed over its workers, their
     physics and rendering seconds; then the writing stage's encoding and the rest."""
     line = f"simulate {stages['simulate_wall_s']:.0f} s"
     if stages.get("physics_s") is not None:
-        line += (f" (over {workers} worker{'s' if workers != 1 else ''}: physics {stages['physics_s']:.0f} s, "
-                 f"render {stages['render_s']:.0f} s)")
+        line += f" (summed over workers: physics {stages['physics_s']:.0f} s, render {stages['render_s']:.0f} s)"
     return line + f"; encode {stages['encode_s']:.0f} s; write {stages['write_s']:.0f} s"
 
 
@@ -359,7 +358,7 @@ def _main(argv: list[str]) -> None:
     command = " ".join(["deform-export", *argv])
     summary = export(cfg, command)
     print(f"\nexported {summary['episodes']} episodes in {summary['wall_time_s']} s")
-    print("  " + stage_line(summary["stages_s"], cfg.workers if cfg.executor == "local" else None))
+    print("  " + stage_line(summary["stages_s"]))
     print(f"  grip-level dataset:   {summary['root']} ({summary['grip_frames']} frames)")
     if summary["frames_root"]:
         print(f"  control-rate dataset: {summary['frames_root']} ({summary['control_frames']} frames)")

@@ -69,9 +69,9 @@ def test_export_reports_where_its_time_went(exported):
     # One worker: its physics and rendering happen inside the simulation stage, and the stages in the export.
     assert st["physics_s"] + st["render_s"] <= st["simulate_wall_s"]
     assert st["simulate_wall_s"] + st["encode_s"] + st["write_s"] <= summary["wall_time_s"] + 0.1
-    line = stage_line(st, 1)
-    assert line.startswith(f"simulate {st['simulate_wall_s']:.0f} s (over 1 worker: physics") and "encode" in line
-    assert "physics" not in stage_line({**st, "physics_s": None, "render_s": None}, None)  # Ray: not measured
+    line = stage_line(st)
+    assert line.startswith(f"simulate {st['simulate_wall_s']:.0f} s (summed over workers: physics") and "encode" in line
+    assert "physics" not in stage_line({**st, "physics_s": None, "render_s": None})  # Ray: not measured
 
 
 def test_card_and_simulator_metadata(exported):
