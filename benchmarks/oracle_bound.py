@@ -100,7 +100,8 @@ def main() -> None:
             rows[str(g.index)] = {"machine": machine, "budget": results["budget"], "seed": g.seed,
                                   "grips": len(g.actions), "oracle_chamfer_l2": res["cost"],
                                   "noop_chamfer_l2": noop, "actions": res["actions"].tolist(),
-                                  "cem_costs": res["cem_costs"].tolist(), "grips_simulated": res["grips_simulated"],
+                                  "cem_costs": res["cem_costs"].tolist(), "prior_cost": res["prior_cost"],
+                                  "grips_simulated": res["grips_simulated"],
                                   "wall_s": time.perf_counter() - t0} | (
                                   {"search_cost": res["search_cost"]} if cost is not None else {})
             out.parent.mkdir(parents=True, exist_ok=True)

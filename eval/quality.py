@@ -11,10 +11,16 @@ stripped to group them. For each suite and configuration:
   then mean ± std over seeds (the issue's headline ratio);
 - `paired diff`: per goal, model - no-op (averaged over seeds), mean ± standard error over goals,
   and on how many goals the model is closer than no-op: a paired comparison has far less noise;
-- `/ oracle`: the same ratio against the physics oracle on the goals it was run on (a `oracle`
-  method in any results file), else `-`;
+- `/ oracle[SxI]`: the same ratio against the physics oracle on the goals it was run on (deform-eval's
+  `oracle` method or benchmarks/oracle_bound.py's JSON), one column per search: samples x iterations,
+  `+prior` when it scored a dataset's windows first, and its cost when not the Chamfer distance
+  (oracles of different searches are never merged); `-` without one;
 - `paired diff vs <first>`: per goal, this configuration - the first one listed (each averaged over
   seeds), mean ± standard error over goals: how a change is judged.
+
+`--per_goal` adds a table per suite of every goal an oracle ran on (no-op's distance, each oracle and
+each configuration over no-op); `--plot PNG` draws the oracles' best cost so far per CEM iteration
+over no-op, one line per goal, with each configuration's distance on that goal at the right.
 """
 
 from __future__ import annotations
@@ -42,16 +48,32 @@ def suite_name(results: dict) -> str:
     return gs.get("suite") or f"{gs['min_grips']}-{gs['max_grips']} grips"
 
 
+def oracle_label(samples: int, iterations: int, prior=None, cost: str = METRIC) -> str:
+    """The name an oracle's search goes by in the tables: oracle[16x20], oracle[16x20+prior], ..."""
+    return f"oracle[{samples}x{iterations}{'+prior' if prior else ''}{'' if cost == METRIC else ' ' + cost}]"
+
+
 def collect_by_suite(all_results: list[dict]) -> dict[str, dict]:
-    """{suite: {"seeds": goal seeds, "methods": {name: {goal_seed: cd}}}}, merged over files."""
+    """{suite: {"seeds": goal seeds, "methods": {name: {goal_seed: cd}}, "traces": {oracle: {goal_seed:
+    best cost so far (m): the prior's best (NaN without one), then after each iteration}}}}, merged over files."""
     suites: dict[str, dict] = {}
     for res in all_results:
         name = suite_name(res)
-        entry = suites.setdefault(name, {"seeds": set(), "methods": {}})
+        entry = suites.setdefault(name, {"seeds": set(), "methods": {}, "traces": {}})
         entry["seeds"] |= set(res["goal_set"]["seeds"])
         for method, m in res["methods"].items():
+            if m.get("kind") == "oracle":  # deform-eval's oracle: named by its search
+                method = oracle_label(m["cem"]["samples"], m["cem"]["iterations"], m.get("prior"))
             entry["methods"].setdefault(method, {}).update({g["seed"]: g[METRIC] for g in m["per_goal"]})
+            for g in m["per_goal"]:
+                if "cem_costs" in g:  # position 0: the prior's best (NaN without one), then iteration 1, 2 ...
+                    start = np.nan if g.get("prior_cost") is None else g["prior_cost"]
+                    entry["traces"].setdefault(method, {})[g["seed"]] = np.fmin.accumulate([start, *g["cem_costs"]])
     return suites
+
+
+def oracles(methods: dict) -> list[str]:
+    return sorted(m for m in methods if m.startswith("oracle["))
 
 
 def _fmt(vals, digits=3) -> str:
@@ -63,7 +85,7 @@ def quality_rows(suite: dict) -> list[dict]:
     methods = suite["methods"]
     if "noop" not in methods:
         return []  # quality_table says why
-    noop, oracle = methods["noop"], methods.get("oracle", {})
+    noop = methods["noop"]
     groups = defaultdict(list)
     for name in methods:
         if name.startswith("deform_wm"):
@@ -78,11 +100,12 @@ def quality_rows(suite: dict) -> list[dict]:
                "cd": per_seed.mean(1), "ratio_noop": per_seed.mean(1) / noop_cd.mean(),
                "diff_mean": diff.mean(), "diff_sem": diff.std(ddof=1) / np.sqrt(len(diff)) if len(diff) > 1 else 0.0,
                "closer": int((diff < 0).sum())}
-        og = [g for g in goals if g in oracle]
-        if og:
-            idx = [goals.index(g) for g in og]
-            row["ratio_oracle"] = per_seed[:, idx].mean(1) / np.mean([oracle[g] for g in og])
-            row["oracle_goals"] = len(og)
+        row["vs_oracle"] = {}  # {oracle: (per-seed ratio on the goals it ran on, how many)}
+        for name in oracles(methods):
+            og = [g for g in goals if g in methods[name]]
+            if og:
+                idx = [goals.index(g) for g in og]
+                row["vs_oracle"][name] = (per_seed[:, idx].mean(1) / np.mean([methods[name][g] for g in og]), len(og))
         row["per_goal"] = dict(zip(goals, per_seed.mean(0), strict=True))
         rows.append(row)
     ref = rows[0]["per_goal"] if rows else {}
@@ -101,23 +124,89 @@ def quality_table(all_results: list[dict]) -> str:
         if "noop" not in m:
             out.append("no noop results for these goals: the ratios need deform-eval --baselines=true on them\n")
             continue
-        rows = quality_rows(suite)
-        out.append("| configuration | seeds | CD mean-L2 (m) | / noop | paired diff vs noop (m) | closer | / oracle "
-                   f"| paired diff vs {rows[0]['config'] if rows else '-'} (m) |")
-        out.append("|---|---|---|---|---|---|---|---|")
+        rows, orc_names = quality_rows(suite), oracles(m)
+        orc_cols = [f"/ {o}" for o in orc_names] or ["/ oracle"]
+        out.append("| configuration | seeds | CD mean-L2 (m) | / noop | paired diff vs noop (m) | closer | "
+                   + " | ".join(orc_cols) + f" | paired diff vs {rows[0]['config'] if rows else '-'} (m) |")
+        out.append("|---" * (7 + len(orc_cols)) + "|")
         for r in rows:
-            orc = f"{_fmt(r['ratio_oracle'])} ({r['oracle_goals']} goals)" if "ratio_oracle" in r else "-"
+            orc = [f"{_fmt(r['vs_oracle'][o][0])} ({r['vs_oracle'][o][1]} goals)" if o in r["vs_oracle"] else "-"
+                   for o in orc_names] or ["-"]
             vs = "-" if "vs_first" not in r else (f"{r['vs_first'][0]:+.4f} ± {r['vs_first'][1]:.4f} "
                                                   f"(closer on {r['vs_first'][2]}/{r['vs_first'][3]})")
             out.append(f"| {r['config']} | {r['seeds']} | {_fmt(r['cd'], 4)} | {_fmt(r['ratio_noop'])} | "
-                       f"{r['diff_mean']:+.4f} ± {r['diff_sem']:.4f} | {r['closer']}/{r['goals']} | {orc} | {vs} |")
-        for base in ("noop", "random", "oracle", "replay"):
+                       f"{r['diff_mean']:+.4f} ± {r['diff_sem']:.4f} | {r['closer']}/{r['goals']} | "
+                       + " | ".join(orc) + f" | {vs} |")
+        for base in ("noop", "random", "replay", *orc_names):
             if base in m:
                 vals = list(m[base].values())
                 out.append(f"| {base} | - | {np.mean(vals):.4f} ({len(vals)} goals) | "
-                           f"{np.mean(vals) / np.mean([m['noop'][g] for g in m[base]]):.3f} | | | | |")
+                           f"{np.mean(vals) / np.mean([m['noop'][g] for g in m[base]]):.3f} |" + " |" * (3 + len(orc_cols)))
         out.append("")
     return "\n".join(out)
+
+
+def per_goal_table(all_results: list[dict]) -> str:
+    """Every goal an oracle ran on: no-op's distance, each oracle's and each configuration's over it."""
+    out = []
+    for name, suite in collect_by_suite(all_results).items():
+        m = suite["methods"]
+        orc = oracles(m)
+        goals = sorted({g for o in orc for g in m[o]} & set(m.get("noop", {})))
+        if not goals:
+            continue
+        configs = defaultdict(list)
+        for method in m:
+            if method.startswith("deform_wm"):
+                configs[config_name(method)].append(method)
+        out.append(f"### suite {name}: per goal, / noop (configurations: mean over seeds)\n")
+        out.append("| goal seed | noop (m) | " + " | ".join([*orc, *configs]) + " |")
+        out.append("|---" * (2 + len(orc) + len(configs)) + "|")
+        for g in goals:
+            cells = [f"{m[o][g] / m['noop'][g]:.3f}" if g in m[o] else "-" for o in orc]
+            for runs in configs.values():
+                vals = [m[r][g] for r in runs if g in m[r]]
+                cells.append(f"{np.mean(vals) / m['noop'][g]:.3f} ({len(vals)})" if vals else "-")
+            out.append(f"| {g} | {m['noop'][g]:.4f} | " + " | ".join(cells) + " |")
+        out.append("")
+    return "\n".join(out)
+
+
+def plot_traces(all_results: list[dict], path: Path) -> Path | None:
+    """Per suite: each oracle's best cost so far / noop per CEM iteration (0 = the prior's best, when it
+    scored one), a line per goal; each configuration's mean distance / noop on that goal at the right."""
+    suites = {n: s for n, s in collect_by_suite(all_results).items() if s["traces"] and "noop" in s["methods"]}
+    if not suites:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(suites), figsize=(6 * len(suites), 4.5), squeeze=False, constrained_layout=True)
+    for ax, (name, suite) in zip(axes[0], suites.items(), strict=True):
+        m, colours = suite["methods"], plt.rcParams["axes.prop_cycle"].by_key()["color"]
+        configs = sorted({config_name(x) for x in m if x.startswith("deform_wm")})
+        goals = sorted({g for t in suite["traces"].values() for g in t} & set(m["noop"]))
+        end = max(len(t[g]) for t in suite["traces"].values() for g in t)
+        for k, g in enumerate(goals):
+            c = colours[k % len(colours)]
+            for style, (o, traces) in zip(("-", "--", ":", "-."), sorted(suite["traces"].items())):
+                if g in traces:
+                    ax.plot(traces[g] / m["noop"][g], style, color=c, label=f"{o}" if k == 0 else None)
+            for j, cfg in enumerate(configs):
+                vals = [m[r][g] for r in m if config_name(r) == cfg and g in m[r]]
+                if vals:
+                    ax.plot(end + 0.5 * j, np.mean(vals) / m["noop"][g], "os^vD"[j % 5], color=c,
+                            label=cfg if k == 0 else None)
+        ax.set(title=f"{name}: {len(goals)} goals", xlabel="CEM iteration (0: the prior's best; markers: models)",
+               ylabel="Chamfer (mean-L2) / no-op")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
 
 
 def from_oracle_bound(data: dict) -> list[dict]:
@@ -127,10 +216,13 @@ def from_oracle_bound(data: dict) -> list[dict]:
         if not isinstance(rows, dict) or folder in ("budget",):
             continue
         meta = json.loads((Path(folder) / "goals.json").read_text())
-        per_goal = [{"seed": r["seed"], METRIC: r["oracle_chamfer_l2"]} for r in rows.values()]
+        per_goal = [{"seed": r["seed"], METRIC: r["oracle_chamfer_l2"]}
+                    | {k: r[k] for k in ("cem_costs", "prior_cost") if k in r} for r in rows.values()]
+        b = data["budget"]
+        name = oracle_label(b["samples"], b["iterations"], b.get("prior"), data.get("cost", METRIC))
         out.append({"goal_set": {"seeds": [r["seed"] for r in rows.values()], "min_grips": meta["min_grips"],
                                  "max_grips": meta["max_grips"], "suite": suite_of(meta)},
-                    "methods": {"oracle": {"per_goal": per_goal}}})
+                    "methods": {name: {"per_goal": per_goal}}})
     return out
 
 
@@ -145,16 +237,26 @@ def suite_of(goal_set_meta: dict) -> str | None:
 
 
 def main(argv: list[str] | None = None) -> None:
-    argv = sys.argv[1:] if argv is None else argv
-    if not argv:
-        raise SystemExit("usage: python -m eval.quality RESULTS_JSON [RESULTS_JSON ...]")
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="python -m eval.quality", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("results", nargs="+", metavar="RESULTS_JSON", help="deform-eval results.json or oracle_bound.py JSON")
+    ap.add_argument("--per_goal", action="store_true", help="also a table per goal of every goal an oracle ran on")
+    ap.add_argument("--plot", metavar="PNG", help="draw the oracles' best cost per CEM iteration beside the models'")
+    a = ap.parse_args(sys.argv[1:] if argv is None else argv)
     results = []
-    for p in map(Path, argv):
+    for p in map(Path, a.results):
         if not p.is_file():
             raise SystemExit(f"{p}: no such results.json (run deform-eval first)")
         data = json.loads(p.read_text())
         results += from_oracle_bound(data) if "budget" in data else [data]
     print(quality_table(results))
+    if a.per_goal:
+        print(per_goal_table(results))
+    if a.plot:
+        done = plot_traces(results, Path(a.plot))
+        print(f"wrote {done}" if done else f"--plot {a.plot}: no oracle with a per-iteration trace and no-op on its goals")
 
 
 if __name__ == "__main__":

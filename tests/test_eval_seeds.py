@@ -5,6 +5,9 @@ import contextlib
 import io
 import json
 
+import numpy as np
+
+from eval.quality import collect_by_suite, from_oracle_bound
 from eval.quality import main as quality_main
 from eval.seeds import seeds_table
 
@@ -33,13 +36,18 @@ def test_missing_the_bar_is_said():
 
 def test_oracle_bound_json_joins_the_suite_it_was_run_on(tmp_path):
     """benchmarks/oracle_bound.py's JSON names goal folders, whose goals.json keeps the seed base and grip
-    counts but not the suite's name: its oracle must land in deform-eval's suite of the same goals."""
+    counts but not the suite's name: its oracle must land in deform-eval's suite of the same goals. Oracles
+    of different searches get a column each, never one merged figure."""
     goals = tmp_path / "goals"
     goals.mkdir()
     (goals / "goals.json").write_text(json.dumps({"seed_base": 3_000_000, "min_grips": 3, "max_grips": 3}))
     oracle = tmp_path / "oracle.json"
-    oracle.write_text(json.dumps({"budget": {"samples": 16}, "cost": "chamfer_l2", str(goals): {
+    oracle.write_text(json.dumps({"budget": {"samples": 16, "iterations": 5}, "cost": "chamfer_l2", str(goals): {
         "0": {"seed": 3_000_000, "oracle_chamfer_l2": 0.010}, "1": {"seed": 3_000_001, "oracle_chamfer_l2": 0.030}}}))
+    primed = tmp_path / "primed.json"  # the same search with a data prior, on goal 0 only, with its trace
+    primed.write_text(json.dumps({"budget": {"samples": 16, "iterations": 3, "prior": "data"}, "cost": "chamfer_l2",
+                                  str(goals): {"0": {"seed": 3_000_000, "oracle_chamfer_l2": 0.008, "prior_cost": 0.02,
+                                                     "cem_costs": [0.03, 0.01, 0.008]}}}))
     seeds = [3_000_000, 3_000_001, 3_000_002]
 
     def per_goal(cds):
@@ -54,3 +62,18 @@ def test_oracle_bound_json_joins_the_suite_it_was_run_on(tmp_path):
     assert "### suite in_horizon (3 goals)" in table and "grips" not in table  # one suite, not a "3-3 grips" one
     row = next(line for line in table.splitlines() if line.startswith("| deform_wm[learned]@a"))
     assert "| 1.500 (2 goals) |" in row  # (0.02 + 0.04) / (0.010 + 0.030) on the oracle's 2 goals
+
+    png = tmp_path / "traces.png"
+    with contextlib.redirect_stdout(io.StringIO()) as out:
+        quality_main([str(results), str(oracle), str(primed), "--per_goal", f"--plot={png}"])
+    lines = out.getvalue().splitlines()
+    header = next(line for line in lines if line.startswith("| configuration"))
+    assert "| / oracle[16x3+prior] | / oracle[16x5] |" in header
+    row = next(line for line in lines if line.startswith("| deform_wm[learned]@a"))
+    assert "| 2.500 (1 goals) | 1.500 (2 goals) |" in row  # 0.02 / 0.008 on goal 0 alone
+    goal0 = next(line for line in lines if line.startswith("| 3000000 |"))  # per goal: noop, oracles, model
+    assert goal0 == "| 3000000 | 0.0400 | 0.200 | 0.250 | 0.500 (1) |"
+    assert next(line for line in lines if line.startswith("| 3000001 |")) == "| 3000001 | 0.0400 | - | 0.750 | 1.000 (1) |"
+    assert png.stat().st_size > 10_000 and f"wrote {png}" in lines
+    trace = collect_by_suite(from_oracle_bound(json.loads(primed.read_text())))["in_horizon"]["traces"]
+    np.testing.assert_allclose(trace["oracle[16x3+prior]"][3_000_000], [0.02, 0.02, 0.01, 0.008])  # best so far

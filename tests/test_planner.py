@@ -91,6 +91,7 @@ def test_prior_proposals_are_scored_first_and_start_the_gaussian():
                    generator=torch.Generator().manual_seed(0))
     assert [c.shape[1] for c in calls] == [7, 4]  # one extra call for the 7 proposals, then the iterations
     assert res.best_cost.item() <= cost(near[:, None]).item() + 1e-9  # the best proposal is kept
+    torch.testing.assert_close(res.prior_cost, cost(prior).min(dim=1).values)  # and its cost reported
     # the first iteration's Gaussian sits at the 2 elite proposals: its mean (sample 0) is between them
     torch.testing.assert_close(calls[1][0, 0], near[0] + 0.01)
     with pytest.raises(ValueError, match="prior of shape"):

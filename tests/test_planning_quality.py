@@ -153,6 +153,7 @@ def test_oracle_lands_far_closer_than_noop_and_reports_the_executed_cost():
     executed = chamfer_both(sim.particles(), goal)["chamfer_l2"]
     assert np.float32(executed) == np.float32(out["cost"])  # the planner keeps costs in float32
     assert np.all(np.diff(out["cem_costs"]) <= 1e-12)  # the best cost never gets worse
+    assert out["prior_cost"] is None
 
     batches = []  # a batch_cost (benchmarks/oracle_bound.py --latent_cost) scores each batch's scenes in place
 
@@ -170,6 +171,7 @@ def test_oracle_lands_far_closer_than_noop_and_reports_the_executed_cost():
     primed = oracle_plan(search, start, goal, 1, args, prior=np.stack([out["actions"], truth]))
     assert primed["grips_simulated"] == 12 * 3 + 2
     assert primed["cost"] < 0.01 * noop  # the goal's own grip lands on the goal (up to float32 round trips)
+    assert primed["prior_cost"] < 0.01 * noop and primed["cost"] <= primed["prior_cost"]  # the truth was a proposal
     with pytest.raises(ValueError, match="prior window 1 grip 0: z=.* outside the search box"):
         oracle_plan(search, start, goal, 1, args, prior=np.stack([truth, truth + [0.0, 0.0, 1.0, 0.0]]))
     with pytest.raises(FileNotFoundError, match="--oracle.prior=.*nowhere: not a LeRobot dataset"):
@@ -252,7 +254,7 @@ def test_deform_eval_both_suites_with_oracle_writes_paired_quality(tmp_path):
     assert oracle["cem"]["samples"] == 4 and len(oracle["per_goal"][0]["actions"]) == 1
     assert oracle["mean"]["chamfer_l2"] < ih["methods"]["noop"]["mean"]["chamfer_l2"]  # 4 tries at 1 grip
     quality = (out / "quality.md").read_text()
-    assert "### suite in_horizon" in quality and "### suite ood" in quality and "| oracle |" in quality
+    assert "### suite in_horizon" in quality and "### suite ood" in quality and "| oracle[4x1] |" in quality
     # reuse the same goals: --goals.path names the earlier run's folder
     again = run_cli(["--goals.suite=both", f"--goals.path={out}", f"--output_dir={tmp_path / 'again'}",
                      "--plan.horizon=1", "--random.draws=1", "--baselines=true", "--sim.n_particles=500",

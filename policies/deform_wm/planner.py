@@ -28,6 +28,7 @@ class CEMResult:
     iteration_costs: torch.Tensor  # (B, iterations): best elite cost of each iteration
     mean: torch.Tensor  # (B, T, A) final mean, for a warm start
     std: torch.Tensor  # (B, T, A)
+    prior_cost: torch.Tensor | None = None  # (B,) the best proposal's cost, when a prior was scored
 
 
 @torch.no_grad()
@@ -49,7 +50,7 @@ def cem_plan(cost_fn, n_problems: int, horizon: int, action_dim: int, *, samples
     mean = torch.zeros(shape, device=device) if init_mean is None else init_mean.to(device).clone()
     std = torch.full(shape, float(init_std), device=device)
     best_actions, best_cost = mean.clamp(-1, 1).clone(), torch.full((n_problems,), float("inf"), device=device)
-    history = []
+    history, prior_cost = [], None
     rows = torch.arange(n_problems, device=device)
     if prior is not None:
         if prior.shape[0] != n_problems or prior.shape[2:] != shape[1:] or prior.shape[1] < 1:
@@ -60,6 +61,7 @@ def cem_plan(cost_fn, n_problems: int, horizon: int, action_dim: int, *, samples
         elite_cost, elite_idx = cost_fn(proposals).float().topk(k, dim=1, largest=False)
         elite = proposals[rows[:, None], elite_idx]
         best_cost, best_actions = elite_cost[:, 0].clone(), elite[:, 0].clone()
+        prior_cost = best_cost.clone()
         mean = elite.mean(dim=1)
         std = (elite.std(dim=1, unbiased=False) if k > 1 else std).clamp_min(min_std)  # one proposal: init_std
     for _ in range(iterations):
@@ -80,4 +82,4 @@ def cem_plan(cost_fn, n_problems: int, horizon: int, action_dim: int, *, samples
         best_actions = mean.clamp(-1.0, 1.0)
         best_cost = cost_fn(best_actions[:, None]).float()[:, 0]
     iteration_costs = torch.stack(history, dim=1) if history else best_cost.new_zeros(n_problems, 0)
-    return CEMResult(best_actions, best_cost, iteration_costs, mean, std)
+    return CEMResult(best_actions, best_cost, iteration_costs, mean, std, prior_cost)
