@@ -412,6 +412,7 @@ class GoalRun:
     final_latent_cost: float | None = None
     plans: list = field(default_factory=list)  # (grip index, CEM cost per iteration), for the recording
     draws: list[Rollout] = field(default_factory=list)  # several draws (random): rollout is draws[0]
+    extra: dict = field(default_factory=dict)  # more of results.json's per-goal entry (the oracle's search)
 
 
 @dataclass
@@ -523,7 +524,9 @@ def oracle_method(args: OracleArgs) -> Method:
             t0 = time.perf_counter()
             res = oracle_plan(search, ex.snapshot(), g.particles, s.horizon, args, prior=prior)
             runs.append(GoalRun(executor.run(res["actions"], where=f"oracle, goal {g.index}"),
-                                time.perf_counter() - t0, plans=[(1, res["cem_costs"])]))
+                                time.perf_counter() - t0, plans=[(1, res["cem_costs"])],
+                                extra={"cem_costs": res["cem_costs"].tolist(), "prior_cost": res["prior_cost"],
+                                       "grips_simulated": res["grips_simulated"]}))
             s.progress()
         return runs
 
@@ -555,7 +558,7 @@ def goal_result(goal, run: GoalRun) -> tuple[dict, list[dict]]:
         draws = [per_goal_entry(goal, ro, score(ro, goal)) for ro in run.draws]
         mean = {k: float(np.mean([e[k] for e in draws])) for k in SHAPE_METRICS}
         entry = draws[0] | mean | {"draws": [{k: e[k] for k in mean} | {"actions": e["actions"]} for e in draws]}
-    return entry, scores
+    return entry | run.extra, scores
 
 
 def log_rollout(recorder, method: str, goal, run: GoalRun, scores: list[dict]) -> None:
@@ -689,7 +692,7 @@ def run_suites(args: EvalConfig) -> dict:
     <path>/<suite>/goals), then <output_dir>/quality.md pairs them (eval/quality.py)."""
     import copy
 
-    from eval.quality import quality_table
+    from eval.quality import per_goal_table, plot_traces, quality_table
 
     out, by_suite = Path(args.output_dir), {}
     for name in SUITE_NAMES:
@@ -697,7 +700,9 @@ def run_suites(args: EvalConfig) -> dict:
         sub.output_dir, sub.goals.suite = str(out / name), name
         sub.goals.path = str(Path(args.goals.path) / name / "goals") if args.goals.path else None
         by_suite[name] = run(sub)
-    (out / "quality.md").write_text(quality_table(list(by_suite.values())) + "\n")
+    suites = list(by_suite.values())
+    (out / "quality.md").write_text(quality_table(suites) + "\n" + per_goal_table(suites) + "\n")
+    plot_traces(suites, out / "quality.png")  # when an oracle ran: its search per goal beside the models
     return by_suite
 
 
