@@ -14,7 +14,7 @@ stripped to group them. For each suite and configuration:
 - `/ oracle[SxI]`: the same ratio against the physics oracle on the goals it was run on (deform-eval's
   `oracle` method or benchmarks/oracle_bound.py's JSON), one column per search: samples x iterations,
   `+prior` when it scored a dataset's windows first, and its cost when not the Chamfer distance
-  (oracles of different searches are never merged); `-` without one;
+  (oracles that differ in these are never merged); `-` without one;
 - `paired diff vs <first>`: per goal, this configuration - the first one listed (each averaged over
   seeds), mean ± standard error over goals: how a change is judged.
 
