@@ -102,9 +102,10 @@ def oracle_plan(sim, start, goal_particles: np.ndarray, horizon: int, args: Orac
     """CEM over `horizon` grips from the simulator snapshot `start` toward `goal_particles`,
     simulating `sim.scenes` candidates at a time. Returns {"actions" (T, 4) float64, "cost"
     (chamfer_l2 of the executed best plan), "cem_costs" (iterations,) best cost per iteration,
-    "prior_cost" (the best prior window's cost, or None), "grips_simulated"}. batch_cost(sim, n) -> n costs replaces the Chamfer distance: it scores the
-    first n scenes right after each batch (e.g. a world model's latent cost of their rendered
-    images: CEM with perfect dynamics and the model's cost); "cost" is then that cost.
+    "prior_cost" (the best prior window's cost, or None), "grips_simulated"}. batch_cost(sim, n)
+    -> n costs replaces the Chamfer distance: it scores the first n scenes right after each batch
+    (e.g. a world model's latent cost of their rendered images: CEM with perfect dynamics and the
+    model's cost); "cost" is then that cost.
     prior: (P, horizon, 4) grip sequences (world units, inside the search box) scored before the
     first iteration; CEM starts at their elites (cem_plan's prior)."""
     args.validate()

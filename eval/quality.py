@@ -76,6 +76,15 @@ def oracles(methods: dict) -> list[str]:
     return sorted(m for m in methods if m.startswith("oracle["))
 
 
+def config_runs(methods: dict) -> dict[str, list[str]]:
+    """{configuration: its checkpoints' method names} (the seeds of one configuration together)."""
+    groups = defaultdict(list)
+    for name in methods:
+        if name.startswith("deform_wm"):
+            groups[config_name(name)].append(name)
+    return groups
+
+
 def _fmt(vals, digits=3) -> str:
     vals = np.asarray(vals, float)
     return f"{vals.mean():.{digits}f} ± {vals.std():.{digits}f}" if len(vals) > 1 else f"{vals.mean():.{digits}f}"
@@ -86,12 +95,8 @@ def quality_rows(suite: dict) -> list[dict]:
     if "noop" not in methods:
         return []  # quality_table says why
     noop = methods["noop"]
-    groups = defaultdict(list)
-    for name in methods:
-        if name.startswith("deform_wm"):
-            groups[config_name(name)].append(name)
     rows = []
-    for cfg, runs in groups.items():
+    for cfg, runs in config_runs(methods).items():
         goals = sorted(set.intersection(*(set(methods[r]) for r in runs)) & set(noop))
         per_seed = np.array([[methods[r][g] for g in goals] for r in runs])  # (seeds, goals)
         noop_cd = np.array([noop[g] for g in goals])
@@ -155,10 +160,7 @@ def per_goal_table(all_results: list[dict]) -> str:
         goals = sorted({g for o in orc for g in m[o]} & set(m.get("noop", {})))
         if not goals:
             continue
-        configs = defaultdict(list)
-        for method in m:
-            if method.startswith("deform_wm"):
-                configs[config_name(method)].append(method)
+        configs = config_runs(m)
         out.append(f"### suite {name}: per goal, / noop (configurations: mean over seeds)\n")
         out.append("| goal seed | noop (m) | " + " | ".join([*orc, *configs]) + " |")
         out.append("|---" * (2 + len(orc) + len(configs)) + "|")
@@ -186,7 +188,7 @@ def plot_traces(all_results: list[dict], path: Path) -> Path | None:
     fig, axes = plt.subplots(1, len(suites), figsize=(6 * len(suites), 4.5), squeeze=False, constrained_layout=True)
     for ax, (name, suite) in zip(axes[0], suites.items(), strict=True):
         m, colours = suite["methods"], plt.rcParams["axes.prop_cycle"].by_key()["color"]
-        configs = sorted({config_name(x) for x in m if x.startswith("deform_wm")})
+        configs = sorted(config_runs(m).items())
         goals = sorted({g for t in suite["traces"].values() for g in t} & set(m["noop"]))
         end = max(len(t[g]) for t in suite["traces"].values() for g in t)
         for k, g in enumerate(goals):
@@ -194,8 +196,8 @@ def plot_traces(all_results: list[dict], path: Path) -> Path | None:
             for style, (o, traces) in zip(("-", "--", ":", "-."), sorted(suite["traces"].items())):
                 if g in traces:
                     ax.plot(traces[g] / m["noop"][g], style, color=c, label=f"{o}" if k == 0 else None)
-            for j, cfg in enumerate(configs):
-                vals = [m[r][g] for r in m if config_name(r) == cfg and g in m[r]]
+            for j, (cfg, runs) in enumerate(configs):
+                vals = [m[r][g] for r in runs if g in m[r]]
                 if vals:
                     ax.plot(end + 0.5 * j, np.mean(vals) / m["noop"][g], "os^vD"[j % 5], color=c,
                             label=cfg if k == 0 else None)
