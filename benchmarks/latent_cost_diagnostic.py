@@ -5,8 +5,13 @@ is optimising a landscape that cannot find the goal, whatever the number of samp
 plan scores lower than the true grips while landing farther away, CEM has already searched past the
 truth in the model's eyes, and a larger search can only exploit the model's error further.
 
-    .venv/bin/python benchmarks/latent_cost_diagnostic.py EVAL_DIR CHECKPOINT_RUN [CHECKPOINT_RUN ...] [--goals DIR]
+    .venv/bin/python benchmarks/latent_cost_diagnostic.py EVAL_DIR CHECKPOINT_RUN[=NAME] [...] [--goals DIR]
     e.g. outputs/paper/eval outputs/paper/train/learned_seed0
+
+A run is matched to its method in results.json by its folder's name, or by NAME (e.g. a checkpoint
+with an uncertainty head fitted to the run whose plans were evaluated: d4unc_s0=d4ref_s0). When the
+checkpoint has an uncertainty head, each cost is followed by its predicted variance (policy.variance_cost
+summed over the steps; cost + variance is the planner's cost at --plan.uncertainty_weight=1).
 
 EVAL_DIR holds deform-eval's results.json; the goals are EVAL_DIR/goals unless --goals names them (a
 run with --goals.path keeps no copy). Per run, the summary line gives the means over goals of true / noop
@@ -30,7 +35,8 @@ from policies.deform_wm.modeling_deform_wm import DeformWMPolicy
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("eval_dir", type=Path)
-    ap.add_argument("runs", nargs="+", help="training output dirs (their checkpoints/last is loaded)")
+    ap.add_argument("runs", nargs="+", help="training output dirs (their checkpoints/last is loaded), "
+                    "optionally =NAME of the run whose method in results.json to read")
     ap.add_argument("--goals", type=Path, default=None, help="goal set folder (default: EVAL_DIR/goals)")
     args = ap.parse_args()
     goals_dir = args.goals or args.eval_dir / "goals"
@@ -39,9 +45,12 @@ def main() -> None:
     st = load_settings(goal_set=goals, goals_where=str(goals_dir))  # deform-eval's loader
     start = GripExecutor(PlasticineSim(st.sim, st.grip, st.render), st.render.out_size).start().start_image
     print("run, goal: latent cost of  noop | true grips (n) | true first T | executed plan  (CD of the plan)")
-    for run in args.runs:
+    for spec in args.runs:
+        run, _, name = spec.partition("=")
+        name = name or Path(run).name
         policy = DeformWMPolicy.from_pretrained(str(Path(run) / "checkpoints" / "last" / "pretrained_model")).eval()
-        matches = [k for k in results["methods"] if k.endswith("@" + Path(run).name) or k == "deform_wm[learned]"]
+        uncertain = policy.config.uncertainty_head
+        matches = [k for k in results["methods"] if k.endswith("@" + name) or k == "deform_wm[learned]"]
         if len(matches) != 1:
             raise SystemExit(f"{args.eval_dir / 'results.json'}: {len(matches)} methods for run {Path(run).name} "
                              f"({matches or list(results['methods'])}): expected exactly one")
@@ -50,19 +59,27 @@ def main() -> None:
         for goal, row in zip(goals.goals, results["methods"][matches[0]]["per_goal"]):
             z_goal = policy.encode(goal.image_224[None])
 
-            def cost(actions) -> float:
-                z = policy.rollout(z_start, torch.tensor(np.asarray(actions, np.float32))[None])
-                return float(policy.latent_cost(z[:, -1], z_goal).mean())
+            def cost(actions) -> tuple[float, float]:
+                a = torch.tensor(np.asarray(actions, np.float32))[None]
+                z, logvar = policy.rollout(z_start, a, with_logvar=True) if uncertain else (policy.rollout(z_start, a), None)
+                var = float(policy.variance_cost(logvar).sum()) if uncertain else 0.0
+                return float(policy.latent_cost(z[:, -1], z_goal).mean()), var
+
+            def show(c: tuple[float, float]) -> str:
+                return f"{c[0]:.3f} + {c[1]:.3f}" if uncertain else f"{c[0]:.3f}"
 
             plan = np.asarray(row["actions"], np.float32)
             noop, true, planned = float(policy.latent_cost(z_start, z_goal).mean()), cost(goal.actions), cost(plan)
             first_t = true if len(goal.actions) == len(plan) else cost(goal.actions[:len(plan)])
-            rows.append((noop, true, planned))
-            print(f"{Path(run).name}, goal {goal.index}: {noop:.3f} | {true:.3f} ({len(goal.actions)}) | "
-                  f"{first_t:.3f} | {planned:.3f}  (CD {row['chamfer_l2']:.4f})")
-        noop, true, plan = np.array(rows).T
-        print(f"{Path(run).name}: true / noop {np.mean(true / noop):.3f}, plan / noop {np.mean(plan / noop):.3f}, "
-              f"plan below the true grips on {int((plan < true).sum())}/{len(rows)} goals")
+            rows.append((noop, *true, *planned))
+            print(f"{name}, goal {goal.index}: {noop:.3f} | {show(true)} ({len(goal.actions)}) | "
+                  f"{show(first_t)} | {show(planned)}  (CD {row['chamfer_l2']:.4f})")
+        noop, true, true_var, plan, plan_var = np.array(rows).T
+        print(f"{name}: true / noop {np.mean(true / noop):.3f}, plan / noop {np.mean(plan / noop):.3f}, "
+              f"plan below the true grips on {int((plan < true).sum())}/{len(rows)} goals"
+              + (f"; predicted variance / noop: true {np.mean(true_var / noop):.3f}, plan {np.mean(plan_var / noop):.3f}, "
+                 f"plan's above the true grips' on {int((plan_var > true_var).sum())}/{len(rows)}; with it the plan "
+                 f"scores below on {int((plan + plan_var < true + true_var).sum())}/{len(rows)}" if uncertain else ""))
 
 
 if __name__ == "__main__":

@@ -98,6 +98,8 @@ class PlanArgs:
     cost_levels: int | None = None  # policy.cem_cost_levels override (pyramid of windows pool, 2 pool, ...)
     cost_space: str | None = None  # policy.cem_cost_space override: "latent" | "decoded" (the patch decoder's pixels)
     disagreement_weight: float | None = None  # policy.cem_disagreement_weight override (ensembles)
+    # policy.cem_uncertainty_weight override: the predicted variance in the cost (uncertainty_head checkpoints)
+    uncertainty_weight: float | None = None
     pick: str | None = None  # policy.cem_pick override: "best" (lowest-cost sample) | "mean" (final elite mean)
     # policy.plan_bf16 override: "auto" (bf16 autocast where this device computes bf16 natively, else
     # fp32; policies/deform_wm/precision.py), "true" or "false"; None: the checkpoint's setting.
@@ -222,8 +224,10 @@ def check_numeric_flags(args: EvalConfig) -> None:
 
         if p.cost_space not in CEM_COST_SPACES:
             raise ValueError(f"--plan.cost_space={p.cost_space!r}: expected one of {CEM_COST_SPACES}")
-    if p.disagreement_weight is not None and p.disagreement_weight < 0:
-        raise ValueError(f"--plan.disagreement_weight={p.disagreement_weight}: expected >= 0")
+    for flag, value in (("--plan.disagreement_weight", p.disagreement_weight),
+                        ("--plan.uncertainty_weight", p.uncertainty_weight)):
+        if value is not None and value < 0:
+            raise ValueError(f"{flag}={value}: expected >= 0")
     if p.joint and len(split_policy_paths(args)) < 2:
         raise ValueError(f"--plan.joint=true needs at least 2 --policy.path checkpoints, got "
                          f"{len(split_policy_paths(args))}")
@@ -266,6 +270,12 @@ def load_policy(ckpt: Path, args: EvalConfig):
         c.check_cost_space()  # as for a config.json with it: the learned encoder with its decoder
     if p.disagreement_weight is not None:
         c.cem_disagreement_weight = p.disagreement_weight
+    if p.uncertainty_weight is not None:
+        c.cem_uncertainty_weight = p.uncertainty_weight
+        try:
+            c.check_uncertainty()
+        except ValueError as e:
+            raise ValueError(f"--plan.uncertainty_weight with {ckpt}: {e}") from None
     c.cem_pick = c.cem_pick if p.pick is None else p.pick
     if p.bf16 is not None:
         c.plan_bf16 = BF16_CHOICES[str(p.bf16).lower()]

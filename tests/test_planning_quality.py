@@ -1,5 +1,6 @@
 """Planning-quality levers of the world model: the multi-step (open-loop) loss against a
-hand-computed case, the training noise on fed-back inputs, and the ensemble's disagreement cost."""
+hand-computed case, the training noise on fed-back inputs, the ensemble's disagreement cost and the
+uncertainty head's expected-error cost."""
 
 import pytest
 import torch
@@ -120,6 +121,66 @@ def test_disagreement_penalty_steers_the_plan_away_from_where_members_differ():
         return policy.disagreement(preds).mean().item()
 
     assert spread(100.0) < spread(0.0)
+
+
+def test_uncertainty_head_is_a_passenger_of_the_mean_and_fits_alone(tmp_path):
+    """The NLL leaves the mean model's gradients exactly as without the head; a checkpoint without a
+    head refuses to plan with one and, with uncertainty_only, loads with only the head trainable."""
+    torch.manual_seed(0)
+    cfg = dict(train_bf16=False, predict_delta=True)
+    with_head = DeformWMPolicy(tiny_config(uncertainty_head=True, **cfg))
+    plain = DeformWMPolicy(tiny_config(**cfg))
+    missing = plain.load_state_dict(with_head.state_dict(), strict=False)
+    assert missing.unexpected_keys and all(".logvar_head." in k for k in missing.unexpected_keys)
+    batch = _batch(plain)
+    loss_a, info = with_head.forward(batch)
+    loss_b, _ = plain.forward(batch)
+    assert {"uncertainty_nll", "predicted_mse"} <= info.keys() and loss_a.item() != loss_b.item()
+    loss_a.backward()
+    loss_b.backward()
+    params_a = dict(with_head.named_parameters())
+    for name, p in plain.named_parameters():
+        torch.testing.assert_close(params_a[name].grad, p.grad, msg=name)
+    assert params_a["dynamics.logvar_head.2.bias"].grad.abs().sum() > 0
+
+    plain.save_pretrained(tmp_path)
+    with pytest.raises(ValueError, match="no uncertainty head: fit one first"):
+        DeformWMPolicy.from_pretrained(tmp_path, config=tiny_config(uncertainty_head=True, **cfg))
+    fitting = DeformWMPolicy.from_pretrained(tmp_path, config=tiny_config(uncertainty_head=True,
+                                                                          uncertainty_only=True, **cfg))
+    trainable = {n for n, p in fitting.named_parameters() if p.requires_grad}
+    assert trainable and all(".logvar_head." in n for n in trainable)
+    torch.testing.assert_close(fitting.dynamics.head.weight, plain.dynamics.head.weight)
+    with pytest.raises(ValueError, match="cem_uncertainty_weight needs policy.uncertainty_head"):
+        tiny_config(cem_uncertainty_weight=1.0)
+
+
+def test_uncertainty_cost_adds_the_predicted_variance_summed_over_the_steps():
+    torch.manual_seed(0)
+    policy = DeformWMPolicy(tiny_config(uncertainty_head=True, cem_cost_pool=1)).eval()
+    with torch.no_grad():  # a variance that depends on the input, so the steps differ
+        policy.dynamics.logvar_head[2].weight.normal_(0, 0.5)
+    n, d = policy.config.n_patches, policy.config.latent_dim
+    z_hist, a_hist = torch.randn(2, 1, n, d), torch.zeros(2, 0, 4)
+    z_goal = torch.randn(2, n, d)
+    cands = torch.rand(2, 5, 3, 4) * 2 - 1
+    cost_fn = policy.planning_cost(z_hist, a_hist, z_goal, 3)
+    base = cost_fn(cands)
+    policy.config.cem_uncertainty_weight = 0.5
+    penalised = policy.planning_cost(z_hist, a_hist, z_goal, 3)(cands)
+    with torch.no_grad():
+        flat = cands.reshape(10, 3, 4)
+        idx = torch.arange(10) // 5
+        preds, logvar = policy._rollout_normalized(z_hist[idx], a_hist[idx], flat, 0, True)
+    expected = (preds[:, -1] - z_goal[idx]).pow(2).mean(dim=(-2, -1)) + 0.5 * logvar.exp().mean(dim=(-2, -1)).sum(1)
+    torch.testing.assert_close(base, (preds[:, -1] - z_goal[idx]).pow(2).mean(dim=(-2, -1)).reshape(2, 5))
+    torch.testing.assert_close(penalised, expected.reshape(2, 5))
+    policy.config.plan_kv_cache = False  # the full recompute gives the same variances
+    with torch.no_grad():
+        _, logvar_full = policy._rollout_normalized(z_hist[idx], a_hist[idx], flat, 0, True)
+    torch.testing.assert_close(logvar_full, logvar, atol=1e-5, rtol=1e-4)
+    policy.config.cem_cost_pool = 2  # a 2 x 2 window's average: a quarter of its patches' variance
+    torch.testing.assert_close(policy.variance_cost(logvar), logvar.exp().mean(dim=(-2, -1)) / 4)
 
 
 def test_oracle_lands_far_closer_than_noop_and_reports_the_executed_cost():

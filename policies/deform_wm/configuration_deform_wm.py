@@ -113,6 +113,15 @@ class DeformWMConfig(PreTrainedConfig):
     # cem_disagreement_weight x the members' variance of the predicted final latents (pooled like
     # the cost), so CEM avoids grips the model does not know.
     ensemble_size: int = 1
+    # A second head predicts the log-variance of each patch latent's next-step error, trained by the
+    # Gaussian NLL on the detached mean, features and target (the mean model trains exactly as
+    # without it). CEM's cost then adds cem_uncertainty_weight x the predicted variance summed over
+    # the rollout's steps: 1 makes the cost the expected squared error (the patches' errors taken as
+    # independent, so a k x k window's average has 1/k^2 of their variance), and a grip whose outcome
+    # the model cannot tell is no longer scored as if it could. uncertainty_only trains the head alone: fit one to a trained checkpoint with
+    # deform-train --policy.path=CKPT --policy.uncertainty_head=true --policy.uncertainty_only=true.
+    uncertainty_head: bool = False
+    uncertainty_only: bool = False
 
     # --- CEM planner -------------------------------------------------------------------
     horizon: int = 3  # grips planned per call (T)
@@ -142,6 +151,7 @@ class DeformWMConfig(PreTrainedConfig):
     # shapes by both; the policy README has the figures).
     cem_cost_space: str = "latent"
     cem_disagreement_weight: float = 0.0  # ensemble_size > 1 only
+    cem_uncertainty_weight: float = 0.0  # uncertainty_head only: weight of the predicted variance in the cost
     # CEM first scores the training episodes' own horizon-grip sequences (and the warm start) and
     # starts its Gaussian at their elites (action_prior.py): the model is most right on those grips.
     # cem_prior_actions (P, horizon, A) in dataset units is read from the dataset's train split when
@@ -188,6 +198,7 @@ class DeformWMConfig(PreTrainedConfig):
             raise ValueError(f"policy.cem_cost_pool={self.cem_cost_pool}: expected 1..{self.patches_per_side} "
                              f"(patches per side)")
         self.check_cost_levels()
+        self.check_uncertainty()
         if self.encoder_input_size % self.patch_size:
             raise ValueError(
                 f"policy.encoder_input_size={self.encoder_input_size} is not a multiple of "
@@ -236,6 +247,15 @@ class DeformWMConfig(PreTrainedConfig):
         if self.cem_cost_levels < 1 or coarsest > self.patches_per_side:
             raise ValueError(f"policy.cem_cost_levels={self.cem_cost_levels}: expected >= 1 with the coarsest window "
                              f"cem_cost_pool x 2^(levels-1) = {coarsest} <= {self.patches_per_side} (patches per side)")
+
+    def check_uncertainty(self) -> None:
+        if self.cem_uncertainty_weight < 0:
+            raise ValueError(f"policy.cem_uncertainty_weight={self.cem_uncertainty_weight}: expected >= 0")
+        if (self.cem_uncertainty_weight > 0 or self.uncertainty_only) and not self.uncertainty_head:
+            flag = "cem_uncertainty_weight" if self.cem_uncertainty_weight > 0 else "uncertainty_only"
+            raise ValueError(f"policy.{flag} needs policy.uncertainty_head=true (a checkpoint without the head: "
+                             "fit one with deform-train --policy.path=CKPT --policy.uncertainty_head=true "
+                             "--policy.uncertainty_only=true)")
 
     def check_cost_space(self) -> None:
         if self.cem_cost_space not in CEM_COST_SPACES:

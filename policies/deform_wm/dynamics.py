@@ -11,6 +11,10 @@ rollouts use this to skip padded tokens.
 Output at frame position i is the prediction of frame i+1 (teacher forcing in training); with
 ``predict_delta`` the head gives the change z_{i+1} - z_i, added to the input latent.
 
+With ``uncertainty_head`` a second head gives the log-variance of each output latent's error, from
+the detached features (the mean's training does not see it); ``forward(..., with_logvar=True)``
+and ``step`` return it beside the mean.
+
 Temporal positions are anchored at the first real frame (``first_anchored``: a frame's position
 is how many real frames precede it) or, in checkpoints from before that, at the newest frame.
 First-anchored, a frame's tokens never change once computed (they see only earlier frames, at
@@ -50,7 +54,8 @@ class Block(nn.Module):
 class LatentDynamics(nn.Module):
     def __init__(self, latent_dim: int, n_patches: int, n_history: int, action_dim: int, width: int,
                  depth: int, heads: int, mlp_dim: int, action_hidden: int, dropout: float = 0.0,
-                 predict_delta: bool = False, grip_features: int = 0, first_anchored: bool = True):
+                 predict_delta: bool = False, grip_features: int = 0, first_anchored: bool = True,
+                 uncertainty_head: bool = False):
         super().__init__()
         self.n_patches, self.n_history, self.predict_delta = n_patches, n_history, predict_delta
         self.first_anchored = first_anchored
@@ -69,6 +74,11 @@ class LatentDynamics(nn.Module):
         if predict_delta:  # start from "the grip changes nothing", the right prior for most patches
             nn.init.zeros_(self.head.weight)
             nn.init.zeros_(self.head.bias)
+        self.logvar_head = None
+        if uncertainty_head:  # starts at variance e^-4 = 0.018 per dimension, about a one-step error
+            self.logvar_head = nn.Sequential(nn.Linear(width, width), nn.GELU(), nn.Linear(width, latent_dim))
+            nn.init.zeros_(self.logvar_head[2].weight)
+            nn.init.constant_(self.logvar_head[2].bias, -4.0)
 
     def attention_mask(self, frame_valid: torch.Tensor) -> torch.Tensor:
         """(B, F) bool -> (B, 1, F*N, F*N) bool: True where a query token may attend a key."""
@@ -81,9 +91,10 @@ class LatentDynamics(nn.Module):
         return allowed.repeat_interleave(n, 1).repeat_interleave(n, 2)[:, None]
 
     def forward(self, z: torch.Tensor, actions: torch.Tensor, frame_valid: torch.Tensor | None = None,
-                grip_feats: torch.Tensor | None = None) -> torch.Tensor:
+                grip_feats: torch.Tensor | None = None, with_logvar: bool = False):
         """z (B, F, N, D), actions (B, F, A) normalised, frame_valid (B, F), grip_feats (B, F, N, G)
-        per-patch action features (when built with grip_features) -> (B, F, N, D).
+        per-patch action features (when built with grip_features) -> (B, F, N, D), and with
+        ``with_logvar`` the predicted log-variances (B, F, N, D) too.
 
         F <= n_history; the F frames take the last F temporal positions (the newest frame is
         always at position n_history - 1, exactly as in training windows).
@@ -101,21 +112,28 @@ class LatentDynamics(nn.Module):
         mask = self.attention_mask(frame_valid)
         for block in self.blocks:
             x, _ = block(x, mask)
-        return self.predict(z, x)
+        return self.predict(z, x, with_logvar)
 
     def embed(self, z, actions, grip_feats, pos) -> torch.Tensor:
         x = self.latent_in(z) + self.spatial_pos + pos + self.action_encoder(actions)[:, :, None]
         return x + self.grip_encoder(grip_feats) if self.grip_encoder is not None else x
 
-    def predict(self, z: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-        out = self.head(self.norm(x)).reshape(z.shape)
-        return z + out if self.predict_delta else out
+    def predict(self, z: torch.Tensor, x: torch.Tensor, with_logvar: bool = False):
+        h = self.norm(x)
+        out = self.head(h).reshape(z.shape)
+        mean = z + out if self.predict_delta else out
+        if not with_logvar:
+            return mean
+        if self.logvar_head is None:
+            raise ValueError("dynamics built without uncertainty_head: no variance to return")
+        return mean, self.logvar_head(h.detach()).reshape(z.shape).clamp(-15.0, 5.0)
 
     def step(self, z: torch.Tensor, actions: torch.Tensor, past: list | None = None,
-             grip_feats: torch.Tensor | None = None) -> tuple[torch.Tensor, list]:
+             grip_feats: torch.Tensor | None = None, with_logvar: bool = False) -> tuple:
         """One more real frame: z (B, 1, N, D), actions (B, 1, A), past = the key/value list this
         returned for the earlier frames (None for the first) -> (prediction (B, 1, N, D), the list
-        with this frame's keys and values added). The same outputs as forward() on all the frames."""
+        with this frame's keys and values added; with ``with_logvar``: prediction, log-variance, list).
+        The same outputs as forward() on all the frames."""
         t = 0 if past is None else past[0][0].shape[2] // self.n_patches
         if not self.first_anchored or t >= self.n_history:
             raise ValueError(f"dynamics.step: frame {t} of a model with n_history={self.n_history}, "
@@ -125,4 +143,5 @@ class LatentDynamics(nn.Module):
         for i, block in enumerate(self.blocks):
             x, layer_kv = block(x, None, None if past is None else past[i])
             kv.append(layer_kv)
-        return self.predict(z, x), kv
+        out = self.predict(z, x, with_logvar)
+        return (*out, kv) if with_logvar else (out, kv)

@@ -28,6 +28,17 @@ def check_safetensors(path: Path) -> None:
         raise ValueError(f"{path}: truncated: {size} bytes, its header declares {8 + n + end}; copy it again or retrain")
 
 
+def saved_tensor_names(path: Path) -> list[str] | None:
+    """The tensor names in a safetensors file's header (None: no such local file)."""
+    path = Path(path)
+    if not path.is_file():
+        return None
+    check_safetensors(path)
+    with open(path, "rb") as f:
+        (n,) = struct.unpack("<Q", f.read(8))
+        return [k for k in json.loads(f.read(n)) if k != "__metadata__"]
+
+
 def check_dataset_files(root: Path, episodes: list[int] | None = None) -> None:
     """Every data parquet and video the episodes need exists, opens, and holds their frames."""
     import av

@@ -50,6 +50,7 @@ from .action_prior import grip_windows
 from .configuration_deform_wm import DeformWMConfig
 from .dynamics import LatentDynamics
 from .encoders import build_encoder, load_dinov2_weights
+from .files import saved_tensor_names
 from .planner import cem_plan
 from .precision import autocast
 from .simulator_meta import (CHECKPOINT_SIM_FILE, DATASET_SIM_FILE, cell_centres_world, check_camera,
@@ -99,7 +100,8 @@ class DeformWMPolicy(PreTrainedPolicy):
             return LatentDynamics(
                 config.latent_dim, config.n_patches, config.n_history, len(config.action_low), config.width,
                 config.depth, config.n_heads, config.mlp_dim, config.action_embed_hidden, config.dropout,
-                config.predict_delta, 3 if config.gripper_frame_actions else 0, config.temporal_anchor == "first")
+                config.predict_delta, 3 if config.gripper_frame_actions else 0, config.temporal_anchor == "first",
+                config.uncertainty_head)
 
         self.dynamics = make_dynamics()
         centres = cell_centres_world(config.camera_view_size or 0.0, config.patches_per_side)
@@ -116,6 +118,9 @@ class DeformWMPolicy(PreTrainedPolicy):
             high = torch.as_tensor(np.asarray(dataset_stats[ACTION]["max"]), dtype=torch.float32).flatten()
         self.register_buffer("action_low", low.float())
         self.register_buffer("action_high", high.float())
+        if config.uncertainty_only:  # fit the variance heads of a trained model: nothing else moves
+            for name, param in self.named_parameters():
+                param.requires_grad_(".logvar_head." in name)
         self._feature_cache: OrderedDict[bytes, Tensor] = OrderedDict()
         self.reset()
 
@@ -156,11 +161,28 @@ class DeformWMPolicy(PreTrainedPolicy):
             kwargs["config"] = kwargs.get("config") or DeformWMConfig.from_pretrained(pretrained_name_or_path)
             for key, value in legacy.items():
                 setattr(kwargs["config"], key, value)
+        if saved is not None and kwargs.get("config") is None:
+            kwargs["config"] = DeformWMConfig.from_pretrained(pretrained_name_or_path)
+        config = kwargs.get("config")
+        saved_keys = saved_tensor_names(Path(pretrained_name_or_path) / "model.safetensors")
+        fitting_head = (config is not None and config.uncertainty_head and saved_keys is not None
+                        and not any(".logvar_head." in k for k in saved_keys))
+        if fitting_head and not config.uncertainty_only:
+            raise ValueError(f"{pretrained_name_or_path}: policy.uncertainty_head=true but the checkpoint has no "
+                             f"uncertainty head: fit one first (deform-train --policy.path={pretrained_name_or_path} "
+                             "--policy.uncertainty_head=true --policy.uncertainty_only=true)")
         cls._loading_checkpoint = True
-        try:
-            policy = super().from_pretrained(pretrained_name_or_path, strict=strict, **kwargs)
+        try:  # a head being fitted starts fresh; every other tensor must be in the file
+            policy = super().from_pretrained(pretrained_name_or_path, strict=strict and not fitting_head, **kwargs)
         finally:
             cls._loading_checkpoint = False
+        if fitting_head:
+            expected = set(policy.state_dict())
+            missing = sorted(k for k in expected - set(saved_keys) if ".logvar_head." not in k)
+            unexpected = sorted(set(saved_keys) - expected)
+            if missing or unexpected:
+                raise ValueError(f"{pretrained_name_or_path}/model.safetensors: missing tensors {missing[:5]}, "
+                                 f"unexpected {unexpected[:5]} (only the uncertainty head may be missing)")
         if policy.simulator_meta is None and Path(pretrained_name_or_path).is_dir():
             policy.simulator_meta = read_simulator_meta(Path(pretrained_name_or_path) / CHECKPOINT_SIM_FILE)
         return policy
@@ -207,9 +229,11 @@ class DeformWMPolicy(PreTrainedPolicy):
     def members(self) -> list[LatentDynamics]:
         return [self.dynamics, *self.extra_dynamics]
 
-    def predict_next(self, z: Tensor, a: Tensor, frame_valid: Tensor | None = None, member: int = 0) -> Tensor:
-        """Ensemble member ``member``'s dynamics on latents (B, F, N, D) and normalised grips (B, F, 4)."""
-        return self.members[member](z, a, frame_valid, self._dynamics_grip_features(a))
+    def predict_next(self, z: Tensor, a: Tensor, frame_valid: Tensor | None = None, member: int = 0,
+                     with_logvar: bool = False):
+        """Ensemble member ``member``'s dynamics on latents (B, F, N, D) and normalised grips (B, F, 4)
+        (and the predicted log-variances, with ``with_logvar``)."""
+        return self.members[member](z, a, frame_valid, self._dynamics_grip_features(a), with_logvar)
 
     def _dynamics_grip_features(self, a: Tensor) -> Tensor | None:
         return self.grip_features(a) if self.config.gripper_frame_actions else None
@@ -290,11 +314,16 @@ class DeformWMPolicy(PreTrainedPolicy):
             if self.training and cfg.dynamics_input_noise > 0:  # not on the first real frame: a rollout's is real
                 after_first = ((~frame_pad[:, :h]).cumsum(1) > 1)[:, :, None, None]
                 z_in = z_in + torch.randn_like(z_in) * cfg.dynamics_input_noise * after_first
-            preds, open_preds = [], []
+            preds, open_preds, logvars = [], [], []
             for m in range(cfg.ensemble_size):
                 if cfg.multistep_weight > 0:
                     teacher, open_loop = self.open_loop(z_in, actions, valid_in, m)
                     open_preds.append(open_loop)
+                    if cfg.uncertainty_head:
+                        logvars.append(self.predict_next(z_in, actions, valid_in, m, with_logvar=True)[1])
+                elif cfg.uncertainty_head:
+                    teacher, logvar = self.predict_next(z_in, actions, valid_in, m, with_logvar=True)
+                    logvars.append(logvar)
                 else:
                     teacher = self.predict_next(z_in, actions, valid_in, m)
                 preds.append(teacher)
@@ -329,6 +358,15 @@ class DeformWMPolicy(PreTrainedPolicy):
                 recon = (self.patch_decoder(real_tokens) - target).pow(2).mean()
                 extra = extra + cfg.recon_weight * recon
                 info["recon"] = recon.item()
+        if logvars:  # Gaussian NLL of the mean's error; mean, target and features detached
+            err = torch.stack([(p.float() - z[:, 1:].float()).detach().pow(2) for p in preds])
+            lv = torch.stack(logvars).float()
+            nll = 0.5 * (lv + err * torch.exp(-lv)).mean(dim=(0, 3, 4))  # (B, H)
+            extra = extra + (nll * valid).sum(1) / valid.sum(1).clamp_min(1) if reduction == "none" else \
+                extra + (nll * valid).sum() / valid.sum().clamp_min(1)
+            predicted = (lv.exp().mean(dim=(0, 3, 4)) * valid).sum() / valid.sum().clamp_min(1)
+            info |= {"uncertainty_nll": ((nll * valid).sum() / valid.sum().clamp_min(1)).item(),
+                     "predicted_mse": predicted.item()}  # calibrated: close to mse
         if reduction == "none":
             return per_sample + extra, info
         return mse + extra, info
@@ -357,6 +395,14 @@ class DeformWMPolicy(PreTrainedPolicy):
             costs.append(diff.pow(2).mean(dim=(-2, -1)))
         return torch.stack(costs).mean(0)
 
+    def variance_cost(self, logvar: Tensor) -> Tensor:
+        """Predicted log-variances (..., N, D) -> (...): the variance latent_cost's differences would add,
+        with the patches' errors independent (a k x k window's average has 1/k^2 of their variance),
+        averaged over the levels like the cost. Per patch (k = 1) it is exact."""
+        k0, n_levels = self.config.cem_cost_pool, self.config.cem_cost_levels
+        shrink = sum(1.0 / (k0 * 2**level) ** 2 for level in range(n_levels)) / n_levels
+        return logvar.float().exp().mean(dim=(-2, -1)) * shrink
+
     def disagreement(self, z_members: Tensor) -> Tensor:
         """Ensemble spread of predicted latents (K, ..., N, D) -> (...): the variance over members,
         pooled like the cost and averaged over patches and dimensions (same units as latent_cost)."""
@@ -364,39 +410,49 @@ class DeformWMPolicy(PreTrainedPolicy):
         return torch.stack([self.latent_cost(z, mean) for z in z_members]).mean(0)
 
     # ---- rollouts --------------------------------------------------------------------
-    def _rollout_normalized(self, z_hist: Tensor, a_hist: Tensor, actions: Tensor, member: int = 0) -> Tensor:
+    def _rollout_normalized(self, z_hist: Tensor, a_hist: Tensor, actions: Tensor, member: int = 0,
+                            with_logvar: bool = False):
         """z_hist (B, h, N, D) real frames, a_hist (B, h-1, A) grips applied from the first
-        h-1 of them, actions (B, T, A) normalised grips from the last frame on -> (B, T, N, D).
+        h-1 of them, actions (B, T, A) normalised grips from the last frame on -> (B, T, N, D)
+        (with ``with_logvar``, also each step's predicted log-variances (B, T, N, D)).
         Only real frames enter the transformer (padding would be invisible anyway)."""
         n_hist = self.config.n_history
         dyn = self.members[member]
         if self.config.plan_kv_cache and dyn.first_anchored and z_hist.shape[1] + actions.shape[1] - 1 <= n_hist:
-            return self._rollout_cached(dyn, z_hist, a_hist, actions)
-        zs, acts, preds = z_hist, a_hist, []
+            return self._rollout_cached(dyn, z_hist, a_hist, actions, with_logvar)
+        zs, acts, preds, logvars = z_hist, a_hist, [], []
         for k in range(actions.shape[1]):
             acts = torch.cat([acts, actions[:, k : k + 1]], dim=1)
-            nxt = self.predict_next(zs[:, -n_hist:], acts[:, -n_hist:], member=member)[:, -1]
+            out = self.predict_next(zs[:, -n_hist:], acts[:, -n_hist:], member=member, with_logvar=with_logvar)
+            nxt = out[0][:, -1] if with_logvar else out[:, -1]
+            if with_logvar:
+                logvars.append(out[1][:, -1])
             preds.append(nxt)
             zs = torch.cat([zs, nxt[:, None]], dim=1)
-        return torch.stack(preds, dim=1)
+        return (torch.stack(preds, dim=1), torch.stack(logvars, dim=1)) if with_logvar else torch.stack(preds, dim=1)
 
-    def _rollout_cached(self, dyn: LatentDynamics, z_hist: Tensor, a_hist: Tensor, actions: Tensor) -> Tensor:
+    def _rollout_cached(self, dyn: LatentDynamics, z_hist: Tensor, a_hist: Tensor, actions: Tensor,
+                        with_logvar: bool = False):
         """_rollout_normalized computing each frame's tokens once (dynamics.step keeps the keys and values)."""
         feats = self._dynamics_grip_features
-        past, preds = None, []
+        past, preds, logvars = None, [], []
         for j in range(z_hist.shape[1] - 1):  # the history, with the grips that were applied
             _, past = dyn.step(z_hist[:, j : j + 1], a_hist[:, j : j + 1], past, feats(a_hist[:, j : j + 1]))
         z = z_hist[:, -1:]
         for k in range(actions.shape[1]):
-            z, past = dyn.step(z, actions[:, k : k + 1], past, feats(actions[:, k : k + 1]))
+            out = dyn.step(z, actions[:, k : k + 1], past, feats(actions[:, k : k + 1]), with_logvar)
+            z, past = out[0], out[-1]
             preds.append(z[:, 0])
-        return torch.stack(preds, dim=1)
+            if with_logvar:
+                logvars.append(out[1][:, 0])
+        return (torch.stack(preds, dim=1), torch.stack(logvars, dim=1)) if with_logvar else torch.stack(preds, dim=1)
 
     @torch.no_grad()
-    def rollout(self, z_history_or_images, actions, history_actions=None) -> Tensor:
+    def rollout(self, z_history_or_images, actions, history_actions=None, with_logvar: bool = False):
         """Predict latents after each grip. ``z_history_or_images``: images (see module doc),
         latents (B, N, D) or a latent history (B, h, N, D); ``actions`` (B, T, 4) and
-        ``history_actions`` (B, h-1, 4) in dataset units. Returns (B, T, N, D) float32."""
+        ``history_actions`` (B, h-1, 4) in dataset units. Returns (B, T, N, D) float32 (with
+        ``with_logvar``, and the uncertainty head's log-variances of each step, the same shape)."""
         x = z_history_or_images
         is_latent = (isinstance(x, Tensor) and x.is_floating_point()
                      and tuple(x.shape[-2:]) == (self.config.n_patches, self.config.latent_dim))
@@ -413,7 +469,8 @@ class DeformWMPolicy(PreTrainedPolicy):
         else:
             a_hist = self.normalize_actions(torch.as_tensor(history_actions, dtype=torch.float32, device=self.device))
         with autocast(self.device, self.config.plan_bf16, "plan_bf16"):
-            return self._rollout_normalized(z, a_hist, actions).float()
+            out = self._rollout_normalized(z, a_hist, actions, with_logvar=with_logvar)
+        return tuple(o.float() for o in out) if with_logvar else out.float()
 
     # ---- planning --------------------------------------------------------------------
     def planning_cost(self, z_hist: Tensor, a_hist: Tensor, z_goal: Tensor, horizon: int):
@@ -428,11 +485,17 @@ class DeformWMPolicy(PreTrainedPolicy):
             costs = []
             for lo in range(0, b * s, micro):  # goals x samples flattened into micro-batches
                 idx = torch.arange(lo, min(lo + micro, b * s), device=flat.device) // s
+                uncertain = cfg.cem_uncertainty_weight > 0
                 with autocast(self.device, cfg.plan_bf16, "plan_bf16"):
-                    preds = torch.stack([self._rollout_normalized(z_hist[idx], a_hist[idx], flat[lo : lo + micro], m)
-                                         for m in range(cfg.ensemble_size)]).float()  # (K, m, T, N, D)
+                    outs = [self._rollout_normalized(z_hist[idx], a_hist[idx], flat[lo : lo + micro], m, uncertain)
+                            for m in range(cfg.ensemble_size)]
+                preds = torch.stack([o[0] if uncertain else o for o in outs]).float()  # (K, m, T, N, D)
                 sq = self.latent_cost(preds, z_goal[idx, None]).mean(0)  # (m, T), the members' mean
                 cost = sq[:, -1] if cfg.cem_cost == "final" else sq.sum(1)
+                if uncertain:  # the delta model's errors add up over the steps: z_T's variance is their sum
+                    var = self.variance_cost(torch.stack([o[1] for o in outs])).mean(0)  # (m, T)
+                    cost = cost + cfg.cem_uncertainty_weight * (var.sum(1) if cfg.cem_cost == "final"
+                                                                 else var.cumsum(1).sum(1))
                 if cfg.ensemble_size > 1 and cfg.cem_disagreement_weight > 0:
                     cost = cost + cfg.cem_disagreement_weight * self.disagreement(preds[:, :, -1])
                 costs.append(cost)

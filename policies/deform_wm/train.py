@@ -252,6 +252,8 @@ def write_model_card(pretrained_dir: Path, cfg, curves: dict, facts: dict) -> Pa
         ("predict_delta", p.predict_delta), ("gripper_frame_actions", p.gripper_frame_actions),
         ("multistep_weight", p.multistep_weight), ("dynamics_input_noise", p.dynamics_input_noise),
         ("ensemble_size", p.ensemble_size),
+        ("uncertainty_head", p.uncertainty_head if not p.uncertainty_only
+         else f"{p.uncertainty_head}, fitted alone to {p.pretrained_path} (uncertainty_only)"),
         ("optimizer", f"AdamW lr {cfg.optimizer.lr}, {p.optimizer_schedule} schedule"),
         ("batch_size", cfg.batch_size), ("steps", cfg.steps), ("epochs", facts.get("epochs") or round(cfg.steps / curves["steps_per_epoch"], 2)),
         ("train_bf16", precision), ("dataset", f"{cfg.dataset.repo_id} ({cfg.dataset.root})"),
@@ -260,6 +262,7 @@ def write_model_card(pretrained_dir: Path, cfg, curves: dict, facts: dict) -> Pa
                 f"{p.cem_cost_space} cost on {p.cem_cost_pool} x {p.cem_cost_pool} patch averages"
                 + (f" and {p.cem_cost_levels - 1} coarser levels" if p.cem_cost_levels > 1 else "")
                 + (f", plus {p.cem_disagreement_weight} x the members' variance" if p.ensemble_size > 1 else "")
+                + (f", plus {p.cem_uncertainty_weight} x the predicted variance" if p.cem_uncertainty_weight > 0 else "")
                 + (f", first the {len(p.cem_prior_actions or [])} training grip sequences" if p.cem_prior else ""))])
     values = {"config": "| setting | value |\n|---|---|\n" + table, "final_train_mse": last("train", "mse"),
               "final_val_mse": last("val", "mse"), "final_val_copy_mse": last("val", "copy_mse"), "encoder": p.encoder, "repo_id": str(cfg.dataset.repo_id),
