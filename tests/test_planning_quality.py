@@ -151,6 +151,10 @@ def test_uncertainty_head_is_a_passenger_of_the_mean_and_fits_alone(tmp_path):
     trainable = {n for n, p in fitting.named_parameters() if p.requires_grad}
     assert trainable and all(".logvar_head." in n for n in trainable)
     torch.testing.assert_close(fitting.dynamics.head.weight, plain.dynamics.head.weight)
+    fitting.save_pretrained(tmp_path / "fitted")  # saved whole: a later fine-tune trains everything
+    refit = DeformWMPolicy.from_pretrained(tmp_path / "fitted")
+    assert refit.config.uncertainty_head and not refit.config.uncertainty_only and fitting.config.uncertainty_only
+    assert all(p.requires_grad for p in refit.parameters())
     with pytest.raises(ValueError, match="cem_uncertainty_weight needs policy.uncertainty_head"):
         tiny_config(cem_uncertainty_weight=1.0)
 

@@ -188,8 +188,14 @@ class DeformWMPolicy(PreTrainedPolicy):
         return policy
 
     def _save_pretrained(self, save_directory: Path, *args, **kwargs) -> None:
-        """LeRobot's save hook (every checkpoint of lerobot-train goes through it), plus deform_sim.json."""
-        super()._save_pretrained(save_directory, *args, **kwargs)
+        """LeRobot's save hook (every checkpoint of lerobot-train goes through it), plus deform_sim.json.
+        A head fitted alone is saved as a whole model (uncertainty_only false), so fine-tuning the
+        checkpoint later trains every tensor again; train_config.json keeps the run's own setting."""
+        fitting, self.config.uncertainty_only = self.config.uncertainty_only, False
+        try:
+            super()._save_pretrained(save_directory, *args, **kwargs)
+        finally:
+            self.config.uncertainty_only = fitting
         if self.simulator_meta is not None:
             write_simulator_meta(self.simulator_meta, Path(save_directory))
 
@@ -362,11 +368,10 @@ class DeformWMPolicy(PreTrainedPolicy):
             err = torch.stack([(p.float() - z[:, 1:].float()).detach().pow(2) for p in preds])
             lv = torch.stack(logvars).float()
             nll = 0.5 * (lv + err * torch.exp(-lv)).mean(dim=(0, 3, 4))  # (B, H)
-            extra = extra + (nll * valid).sum(1) / valid.sum(1).clamp_min(1) if reduction == "none" else \
-                extra + (nll * valid).sum() / valid.sum().clamp_min(1)
+            nll_mean = (nll * valid).sum() / valid.sum().clamp_min(1)
+            extra = extra + ((nll * valid).sum(1) / valid.sum(1).clamp_min(1) if reduction == "none" else nll_mean)
             predicted = (lv.exp().mean(dim=(0, 3, 4)) * valid).sum() / valid.sum().clamp_min(1)
-            info |= {"uncertainty_nll": ((nll * valid).sum() / valid.sum().clamp_min(1)).item(),
-                     "predicted_mse": predicted.item()}  # calibrated: close to mse
+            info |= {"uncertainty_nll": nll_mean.item(), "predicted_mse": predicted.item()}  # calibrated: ~ mse
         if reduction == "none":
             return per_sample + extra, info
         return mse + extra, info
@@ -482,10 +487,9 @@ class DeformWMPolicy(PreTrainedPolicy):
         def cost_fn(candidates: Tensor) -> Tensor:  # (B, S, T, A) -> (B, S)
             s = candidates.shape[1]
             flat = candidates.reshape(b * s, horizon, -1)
-            costs = []
+            costs, uncertain = [], cfg.cem_uncertainty_weight > 0
             for lo in range(0, b * s, micro):  # goals x samples flattened into micro-batches
                 idx = torch.arange(lo, min(lo + micro, b * s), device=flat.device) // s
-                uncertain = cfg.cem_uncertainty_weight > 0
                 with autocast(self.device, cfg.plan_bf16, "plan_bf16"):
                     outs = [self._rollout_normalized(z_hist[idx], a_hist[idx], flat[lo : lo + micro], m, uncertain)
                             for m in range(cfg.ensemble_size)]
