@@ -118,7 +118,8 @@ class DeformWMConfig(PreTrainedConfig):
     # without it). CEM's cost then adds cem_uncertainty_weight x the predicted variance summed over
     # the rollout's steps: 1 makes the cost the expected squared error (the patches' errors taken as
     # independent, so a k x k window's average has 1/k^2 of their variance), and a grip whose outcome
-    # the model cannot tell is no longer scored as if it could. uncertainty_only trains the head alone: fit one to a trained checkpoint with
+    # the model cannot tell is no longer scored as if it could (measured: it plans worse, policy
+    # README, session 20). uncertainty_only trains the head alone, to fit one to a trained checkpoint:
     # deform-train --policy.path=CKPT --policy.uncertainty_head=true --policy.uncertainty_only=true.
     uncertainty_head: bool = False
     uncertainty_only: bool = False
