@@ -10,8 +10,8 @@ import struct
 from pathlib import Path
 
 
-def check_safetensors(path: Path) -> None:
-    """The header parses and the file is as long as the tensors it declares."""
+def check_safetensors(path: Path) -> dict:
+    """The header parses and the file is as long as the tensors it declares; returns the header."""
     path = Path(path)
     size = path.stat().st_size
     try:
@@ -26,6 +26,7 @@ def check_safetensors(path: Path) -> None:
                          "copy it again or retrain") from None
     if size < 8 + n + end:
         raise ValueError(f"{path}: truncated: {size} bytes, its header declares {8 + n + end}; copy it again or retrain")
+    return header
 
 
 def saved_tensor_names(path: Path) -> list[str] | None:
@@ -33,10 +34,7 @@ def saved_tensor_names(path: Path) -> list[str] | None:
     path = Path(path)
     if not path.is_file():
         return None
-    check_safetensors(path)
-    with open(path, "rb") as f:
-        (n,) = struct.unpack("<Q", f.read(8))
-        return [k for k in json.loads(f.read(n)) if k != "__metadata__"]
+    return [k for k in check_safetensors(path) if k != "__metadata__"]
 
 
 def check_dataset_files(root: Path, episodes: list[int] | None = None) -> None:

@@ -157,13 +157,11 @@ class DeformWMPolicy(PreTrainedPolicy):
         # Fields a checkpoint saved before they existed must not take today's default (also when
         # make_policy passes the config): it was trained last-anchored, and it holds no prior.
         legacy = {} if saved is None else {k: v for k, v in LEGACY_DEFAULTS.items() if k not in saved}
-        if legacy:
-            kwargs["config"] = kwargs.get("config") or DeformWMConfig.from_pretrained(pretrained_name_or_path)
-            for key, value in legacy.items():
-                setattr(kwargs["config"], key, value)
         if saved is not None and kwargs.get("config") is None:
             kwargs["config"] = DeformWMConfig.from_pretrained(pretrained_name_or_path)
         config = kwargs.get("config")
+        for key, value in legacy.items():
+            setattr(config, key, value)
         saved_keys = saved_tensor_names(Path(pretrained_name_or_path) / "model.safetensors")
         fitting_head = (config is not None and config.uncertainty_head and saved_keys is not None
                         and not any(".logvar_head." in k for k in saved_keys))
