@@ -45,6 +45,7 @@ def main() -> None:
     ap.add_argument("--samples", type=int, default=16)
     ap.add_argument("--iterations", type=int, default=5)
     ap.add_argument("--elites", type=int, default=4)
+    ap.add_argument("--keep_elites", type=int, default=0, help="elites that compete again in the next iteration")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--scenes", type=int, default=16, help="candidates simulated at once")
     ap.add_argument("--latent_cost", metavar="CHECKPOINT", help="score by this policy's latent cost of the "
@@ -60,13 +61,14 @@ def main() -> None:
     if sum([a.image_cost, a.height_cost, bool(a.latent_cost)]) > 1:
         ap.error("--image_cost, --height_cost and --latent_cost: choose one cost")
     policy = latent_policy(a.latent_cost) if a.latent_cost else None
-    args = OracleArgs(enabled=True, samples=a.samples, iterations=a.iterations, elites=a.elites, scenes=a.scenes,
-                      prior=a.prior)
+    args = OracleArgs(enabled=True, samples=a.samples, iterations=a.iterations, elites=a.elites,
+                      keep_elites=a.keep_elites, scenes=a.scenes, prior=a.prior)
     prior = oracle_prior(args, a.horizon)
     out = Path(a.out)
     results = json.loads(out.read_text()) if out.is_file() else {}
     machine = f"{platform.processor() or platform.machine()}, {a.threads} Taichi thread(s), {args.scenes} scenes"
     budget = {"samples": a.samples, "iterations": a.iterations, "elites": a.elites, "horizon": a.horizon} | (
+        {"keep_elites": a.keep_elites} if a.keep_elites else {}) | (
         {"prior": a.prior, "prior_windows": len(prior)} if prior is not None else {})
     cost_name = (f"latent cost of {a.latent_cost}" if policy else "image_mse" if a.image_cost else
                  "height_mse" if a.height_cost else "chamfer_l2")

@@ -94,6 +94,7 @@ class PlanArgs:
     samples: int | None = None  # CEM overrides; None: the checkpoint's values
     iterations: int | None = None
     elites: int | None = None
+    keep_elites: int | None = None  # policy.cem_keep_elites override: elites that compete again in the next iteration
     cost_pool: int | None = None  # policy.cem_cost_pool override (patch window averaged before the cost)
     cost_levels: int | None = None  # policy.cem_cost_levels override (pyramid of windows pool, 2 pool, ...)
     cost_space: str | None = None  # policy.cem_cost_space override: "latent" | "decoded" (the patch decoder's pixels)
@@ -256,6 +257,9 @@ def load_policy(ckpt: Path, args: EvalConfig):
     c.cem_samples = c.cem_samples if p.samples is None else p.samples
     c.cem_iterations = c.cem_iterations if p.iterations is None else p.iterations
     c.cem_elites = min(c.cem_elites if p.elites is None else p.elites, c.cem_samples)
+    c.cem_keep_elites = min(c.cem_keep_elites, c.cem_elites) if p.keep_elites is None else p.keep_elites
+    if not 0 <= c.cem_keep_elites <= c.cem_elites:
+        raise ValueError(f"--plan.keep_elites={c.cem_keep_elites}: expected 0..elites={c.cem_elites} (of {ckpt})")
     c.cem_cost_pool = c.cem_cost_pool if p.cost_pool is None else p.cost_pool
     if not 1 <= c.cem_cost_pool <= c.patches_per_side:
         raise ValueError(f"--plan.cost_pool={c.cem_cost_pool}: expected 1..{c.patches_per_side} "
@@ -541,7 +545,8 @@ def oracle_method(args: OracleArgs) -> Method:
         return runs
 
     return Method("oracle", run, {"kind": "oracle", "cem": {"samples": args.samples, "iterations": args.iterations,
-                                                            "elites": args.elites, "seed": args.seed},
+                                                            "elites": args.elites, "keep_elites": args.keep_elites,
+                                                            "seed": args.seed},
                                              "scenes": min(args.scenes, args.samples), "prior": args.prior})
 
 

@@ -100,6 +100,36 @@ def test_prior_proposals_are_scored_first_and_start_the_gaussian():
     assert one.best_cost.item() <= cost(near[:, None]).item() + 1e-9
 
 
+def test_kept_elites_compete_again_at_their_known_cost():
+    """keep_elites=K: an iteration's best K elites join the next iteration's samples without being
+    scored again. With a cost that only the prior's proposals score well, classic CEM (K=0) drifts to
+    the new samples' mean after one iteration; with all elites kept the Gaussian stays at the
+    proposals, and both make the same cost calls."""
+    prior = torch.rand(1, 6, 2, 2, generator=torch.Generator().manual_seed(2)) * 2 - 1
+    order = torch.tensor([3, 0, 5, 1, 4, 2])  # proposal 3 is the best, then 0, ...
+    calls = {}
+
+    def cost(actions, key):
+        calls.setdefault(key, []).append(actions.shape[1])
+        match = (actions[:, :, None] - prior[:, None]).abs().amax(dim=(3, 4)) < 1e-7  # (B, S, P)
+        rank = torch.where(match, order.argsort()[None, None].float(), torch.tensor(100.0)).amin(dim=2)
+        return rank + 1e-3 * actions.pow(2).sum(dim=(2, 3))  # new samples: >= 100, ordered by their norm
+
+    runs = {k: cem_plan(lambda a, k=k: cost(a, k), 1, 2, 2, samples=5, iterations=3, elites=2, keep_elites=k,
+                        prior=prior, generator=torch.Generator().manual_seed(0)) for k in (0, 1, 2)}
+    assert calls[0] == calls[1] == calls[2] == [6, 5, 5, 5]  # the kept elites cost no rollouts
+    best_two = prior[0, [3, 0]]
+    torch.testing.assert_close(runs[2].mean[0], best_two.mean(dim=0))  # the Gaussian never left them
+    assert (runs[0].mean[0] - best_two.mean(dim=0)).abs().max() > 1e-3  # classic CEM moved to new samples
+    for k in (0, 1, 2):
+        torch.testing.assert_close(runs[k].best_actions[0], prior[0, 3])  # the best proposal is the plan
+    assert (runs[1].iteration_costs < 100).all() and (runs[0].iteration_costs >= 100).all()
+    with pytest.raises(ValueError, match="keep_elites=3: expected 0..elites=2"):
+        cem_plan(lambda a: cost(a, "x"), 1, 2, 2, samples=5, iterations=1, elites=2, keep_elites=3)
+    with pytest.raises(ValueError, match="policy.cem_keep_elites=3: expected 0..cem_elites=2"):
+        tiny_config(cem_keep_elites=3)
+
+
 def test_zero_iterations_execute_the_best_ranked_proposal():
     target = torch.tensor([[[0.5, -0.5]], [[-0.3, 0.1]]])  # (B=2, T=1, A=2)
     calls = []

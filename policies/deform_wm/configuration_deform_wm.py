@@ -130,6 +130,9 @@ class DeformWMConfig(PreTrainedConfig):
     cem_samples: int = 16
     cem_iterations: int = 20
     cem_elites: int = 4
+    # The best K elites of an iteration compete again in the next at their known cost (iCEM's elite
+    # reuse; planner.py): 0 is classic CEM, which refits from each iteration's new samples alone.
+    cem_keep_elites: int = 0
     cem_init_std: float = 1.0  # in normalised action space, where the dataset range is [-1, 1]
     cem_min_std: float = 0.05
     cem_momentum: float = 0.0  # fraction of the previous mean/std kept at each update
@@ -216,6 +219,8 @@ class DeformWMConfig(PreTrainedConfig):
             raise ValueError(
                 f"policy.cem_elites={self.cem_elites}: expected 1..cem_samples={self.cem_samples}"
             )
+        if not 0 <= self.cem_keep_elites <= self.cem_elites:
+            raise ValueError(f"policy.cem_keep_elites={self.cem_keep_elites}: expected 0..cem_elites={self.cem_elites}")
         if self.n_history < 1 or self.horizon < 1:
             raise ValueError(f"policy.n_history={self.n_history}, horizon={self.horizon}: expected >= 1")
         if not 1 <= self.n_action_steps <= self.horizon:

@@ -514,7 +514,7 @@ class DeformWMPolicy(PreTrainedPolicy):
         return cem_plan(cost_fn, b, horizon, len(cfg.action_low), samples=cfg.cem_samples,
                         iterations=cfg.cem_iterations, elites=cfg.cem_elites, init_mean=init_mean,
                         init_std=cfg.cem_init_std, min_std=cfg.cem_min_std, momentum=cfg.cem_momentum,
-                        pick=cfg.cem_pick, device=self.device, generator=gen,
+                        pick=cfg.cem_pick, device=self.device, generator=gen, keep_elites=cfg.cem_keep_elites,
                         prior=self._prior_proposals(b, horizon, init_mean) if cfg.cem_prior else None)
 
     @torch.no_grad()

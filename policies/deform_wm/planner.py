@@ -5,6 +5,10 @@ samples are Gaussian around a per-problem mean and clipped to the box, so every 
 plan is a legal grip sequence. Each iteration evaluates all B x S sequences with ONE call of
 ``cost_fn`` (the caller batches the rollouts), keeps the top-k elites, and refits mean/std.
 Sample 0 of every iteration is the current mean itself, so the mean is always scored.
+With ``keep_elites=K`` the best K elites of an iteration (or of the prior) compete again in the
+next, at their known cost (iCEM's elite reuse, Pinneri et al. 2020; the cost is deterministic, so
+they are not scored again): a poor draw of 16 samples can no longer move the Gaussian away from
+sequences already found, and the search costs the same number of rollouts.
 Returns the plan, its cost and the final mean (for warm-starting the next call). The plan is
 ``pick="best"``, the lowest-cost sequence seen over all iterations, or ``pick="mean"``, the
 final mean (scored with one more call): with a learned cost the single best of hundreds of
@@ -36,13 +40,15 @@ def cem_plan(cost_fn, n_problems: int, horizon: int, action_dim: int, *, samples
              iterations: int = 20, elites: int = 4, init_mean: torch.Tensor | None = None,
              init_std: float = 1.0, min_std: float = 0.05, momentum: float = 0.0, pick: str = "best",
              device: torch.device | str = "cpu", generator: torch.Generator | None = None,
-             prior: torch.Tensor | None = None) -> CEMResult:
+             prior: torch.Tensor | None = None, keep_elites: int = 0) -> CEMResult:
     """cost_fn: (B, S, T, A) normalised actions in [-1, 1] -> (B, S) costs (lower is better).
     prior: (B, P, T, A) normalised proposals scored before the first iteration; the Gaussian starts at
     the best min(elites, P) of them. iterations=0 with a prior returns its lowest-cost proposal: the
     model only ranks sequences that were executed in the data, and never proposes one of its own."""
     if pick not in CEM_PICKS:
         raise ValueError(f"pick={pick!r}: expected one of {CEM_PICKS}")
+    if not 0 <= keep_elites <= elites:
+        raise ValueError(f"cem_plan: keep_elites={keep_elites}: expected 0..elites={elites}")
     if iterations < 0 or (iterations == 0 and (prior is None or pick == "mean")):
         raise ValueError(f"cem_plan: iterations={iterations} with pick={pick!r} and "
                          f"{'no' if prior is None else 'a'} prior: expected >= 1, or 0 with a prior and pick='best'")
@@ -51,6 +57,7 @@ def cem_plan(cost_fn, n_problems: int, horizon: int, action_dim: int, *, samples
     std = torch.full(shape, float(init_std), device=device)
     best_actions, best_cost = mean.clamp(-1, 1).clone(), torch.full((n_problems,), float("inf"), device=device)
     history, prior_cost = [], None
+    kept, kept_cost = mean.new_zeros(n_problems, 0, *shape[1:]), best_cost.new_zeros(n_problems, 0)
     rows = torch.arange(n_problems, device=device)
     if prior is not None:
         if prior.shape[0] != n_problems or prior.shape[2:] != shape[1:] or prior.shape[1] < 1:
@@ -64,13 +71,16 @@ def cem_plan(cost_fn, n_problems: int, horizon: int, action_dim: int, *, samples
         prior_cost = best_cost.clone()
         mean = elite.mean(dim=1)
         std = (elite.std(dim=1, unbiased=False) if k > 1 else std).clamp_min(min_std)  # one proposal: init_std
+        kept, kept_cost = elite[:, :keep_elites], elite_cost[:, :keep_elites].float()
     for _ in range(iterations):
         noise = torch.randn((n_problems, samples, *shape[1:]), device=device, generator=generator)
         noise[:, 0] = 0.0  # sample 0 = the mean
         candidates = (mean[:, None] + std[:, None] * noise).clamp(-1.0, 1.0)
         costs = cost_fn(candidates).float()  # (B, S)
-        elite_cost, elite_idx = costs.topk(elites, dim=1, largest=False)  # sorted ascending
-        elite = candidates[rows[:, None], elite_idx]  # (B, K, T, A)
+        pool, pool_cost = torch.cat([candidates, kept], dim=1), torch.cat([costs, kept_cost], dim=1)
+        elite_cost, elite_idx = pool_cost.topk(elites, dim=1, largest=False)  # sorted ascending
+        elite = pool[rows[:, None], elite_idx]  # (B, K, T, A)
+        kept, kept_cost = elite[:, :keep_elites], elite_cost[:, :keep_elites]
         improved = elite_cost[:, 0] < best_cost
         best_cost = torch.where(improved, elite_cost[:, 0], best_cost)
         best_actions[improved] = elite[improved, 0]
