@@ -177,8 +177,10 @@ def test_uncertainty_cost_adds_the_predicted_variance_summed_over_the_steps():
         idx = torch.arange(10) // 5
         preds, logvar = policy._rollout_normalized(z_hist[idx], a_hist[idx], flat, 0, True)
     expected = (preds[:, -1] - z_goal[idx]).pow(2).mean(dim=(-2, -1)) + 0.5 * logvar.exp().mean(dim=(-2, -1)).sum(1)
-    torch.testing.assert_close(base, (preds[:, -1] - z_goal[idx]).pow(2).mean(dim=(-2, -1)).reshape(2, 5))
-    torch.testing.assert_close(penalised, expected.reshape(2, 5))
+    # float32 summed in another order (micro-batches, AVX512 kernels): 1e-5 of costs of about 2
+    close = {"atol": 1e-5, "rtol": 1e-4}
+    torch.testing.assert_close(base, (preds[:, -1] - z_goal[idx]).pow(2).mean(dim=(-2, -1)).reshape(2, 5), **close)
+    torch.testing.assert_close(penalised, expected.reshape(2, 5), **close)
     policy.config.plan_kv_cache = False  # the full recompute gives the same variances
     with torch.no_grad():
         _, logvar_full = policy._rollout_normalized(z_hist[idx], a_hist[idx], flat, 0, True)
