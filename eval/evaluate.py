@@ -25,6 +25,7 @@ planner through ``select_action``, which from a fresh episode gives the same pla
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import os
@@ -442,11 +443,23 @@ def policy_method(name: str, ckpt: Path, policy, horizon: int) -> Method:
 
     c = policy.config
     return Method(name, run, {"kind": "policy", "checkpoint": str(ckpt), "encoder": c.encoder,
-                              "cem": {"samples": c.cem_samples, "iterations": c.cem_iterations,
-                                      "elites": c.cem_elites, "cost_pool": c.cem_cost_pool,
-                                      "cost_levels": c.cem_cost_levels,
-                                      "cost_space": c.cem_cost_space, "horizon": horizon,
-                                      "prior": len(c.cem_prior_actions) if c.cem_prior else 0}})
+                              "cem": planner_settings(c, horizon, policy.device)})
+
+
+def planner_settings(c, horizon: int, device) -> dict:
+    """Every setting of the policy's planner, as results.json records it: eval.quality refuses to merge
+    two results under one method name that differ in any of them."""
+    from policies.deform_wm.precision import use_bf16
+
+    prior = c.cem_prior_actions if c.cem_prior else []
+    return {"samples": c.cem_samples, "iterations": c.cem_iterations, "elites": c.cem_elites,
+            "keep_elites": c.cem_keep_elites, "horizon": horizon,
+            "init_std": c.cem_init_std, "min_std": c.cem_min_std, "momentum": c.cem_momentum, "cost": c.cem_cost,
+            "pick": c.cem_pick, "cost_pool": c.cem_cost_pool, "cost_levels": c.cem_cost_levels,
+            "cost_space": c.cem_cost_space, "disagreement_weight": c.cem_disagreement_weight,
+            "uncertainty_weight": c.cem_uncertainty_weight, "prior": len(prior),
+            "prior_digest": hashlib.sha1(json.dumps(prior).encode()).hexdigest()[:12] if prior else None,
+            "bf16": use_bf16(device, c.plan_bf16, "plan_bf16")}
 
 
 def joint_method(ckpts: list[Path], policies, horizon: int, label: str = "") -> Method:
@@ -707,7 +720,7 @@ def run_suites(args: EvalConfig) -> dict:
     <path>/<suite>/goals), then <output_dir>/quality.md pairs them (eval/quality.py)."""
     import copy
 
-    from eval.quality import per_goal_table, plot_traces, quality_table
+    from eval.quality import collect_by_suite, per_goal_table, plot_traces, quality_table
 
     out, by_suite = Path(args.output_dir), {}
     for name in SUITE_NAMES:
@@ -715,7 +728,7 @@ def run_suites(args: EvalConfig) -> dict:
         sub.output_dir, sub.goals.suite = str(out / name), name
         sub.goals.path = str(Path(args.goals.path) / name / "goals") if args.goals.path else None
         by_suite[name] = run(sub)
-    suites = list(by_suite.values())
+    suites = collect_by_suite([r | {"_source": str(out / n / "results.json")} for n, r in by_suite.items()])
     (out / "quality.md").write_text(quality_table(suites) + "\n" + per_goal_table(suites) + "\n")
     plot_traces(suites, out / "quality.png")  # when an oracle ran: its search per goal beside the models
     return by_suite

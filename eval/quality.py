@@ -48,27 +48,89 @@ def suite_name(results: dict) -> str:
     return gs.get("suite") or f"{gs['min_grips']}-{gs['max_grips']} grips"
 
 
-def oracle_label(samples: int, iterations: int, prior=None, cost: str = METRIC) -> str:
-    """The name an oracle's search goes by in the tables: oracle[16x20], oracle[16x20+prior], ..."""
-    return f"oracle[{samples}x{iterations}{'+prior' if prior else ''}{'' if cost == METRIC else ' ' + cost}]"
+def oracle_label(samples: int, iterations: int, prior=None, cost: str = METRIC, elites: int = 4, seed: int = 0,
+                 keep_elites: int = 0) -> str:
+    """The name an oracle's search goes by in the tables: oracle[16x20], oracle[16x20+prior], and with
+    settings other than the defaults their values: oracle[16x20 elites 8 seed 1]."""
+    extra = "".join(f" {k} {v}" for k, v, default in (("elites", elites, 4), ("keep_elites", keep_elites, 0),
+                                                       ("seed", seed, 0)) if v != default)
+    return f"oracle[{samples}x{iterations}{'+prior' if prior else ''}{extra}{'' if cost == METRIC else ' ' + cost}]"
+
+
+# What pairs results per goal: the same goal seeds in the same physics (the simulator and the grips; the
+# camera changes the images, not the Chamfer distance; threads and arch the time, or float order only).
+PHYSICS_KEYS, _NOT_PHYSICS = ("sim", "grip"), {"num_threads", "arch"}
+_NOT_SETTINGS = {"mean", "std", "per_goal", "scenes"}  # numbers, and what changes the time, not the plan
+
+
+def method_settings(results: dict, m: dict) -> dict:
+    """What decides a method's results besides the goals: results.json's description of it, and for a
+    planner the run's MPC flag and plan seed."""
+    settings = {k: v for k, v in m.items() if k not in _NOT_SETTINGS}
+    if m.get("kind") in ("policy", "joint"):
+        settings |= {k: v for k, v in results.get("config", {}).items() if k in ("mpc", "plan_seed")}
+    return settings
+
+
+def differences(a: dict, b: dict, prefix: str = "") -> list[str]:
+    """'key: a vs b' for each key both hold with different values (nested dicts by dotted key); a key
+    only one holds (a results.json from before it was recorded) is not a difference."""
+    out = []
+    for k in sorted(set(a) & set(b)):
+        if isinstance(a[k], dict) and isinstance(b[k], dict):
+            out += differences(a[k], b[k], f"{prefix}{k}.")
+        elif a[k] != b[k]:
+            out.append(f"{prefix}{k}: {a[k]!r} vs {b[k]!r}")
+    return out
+
+
+def source(results: dict) -> str:
+    return results.get("_source", "an in-memory results dict")
 
 
 def collect_by_suite(all_results: list[dict]) -> dict[str, dict]:
     """{suite: {"seeds": goal seeds, "methods": {name: {goal_seed: cd}}, "traces": {oracle: {goal_seed:
-    best cost so far (m): the prior's best (NaN without one), then after each iteration}}}}, merged over files."""
+    best cost so far (m): the prior's best (NaN without one), then after each iteration}}}}, merged over files.
+
+    Merging never mixes two things under one name: a suite's files must share the physics, a method
+    name must mean the same settings in every file, and a goal measured twice must measure the same;
+    otherwise a ValueError names both files and what differs."""
     suites: dict[str, dict] = {}
     for res in all_results:
         name = suite_name(res)
-        entry = suites.setdefault(name, {"seeds": set(), "methods": {}, "traces": {}})
+        entry = suites.setdefault(name, {"seeds": set(), "methods": {}, "traces": {}, "_seen": {}, "_from": {}})
         entry["seeds"] |= set(res["goal_set"]["seeds"])
+        physics = {k: {f: x for f, x in v.items() if f not in _NOT_PHYSICS}
+                   for k, v in res.get("config", {}).items() if k in PHYSICS_KEYS}
+        if physics:
+            first = entry.setdefault("_physics", (physics, source(res)))
+            if diff := differences(first[0], physics):
+                raise ValueError(f"suite {name}: {first[1]} and {source(res)} ran the same goal seeds in different "
+                                 f"physics ({'; '.join(diff[:4])}): their results do not pair per goal")
         for method, m in res["methods"].items():
             if m.get("kind") == "oracle":  # deform-eval's oracle: named by its search
-                method = oracle_label(m["cem"]["samples"], m["cem"]["iterations"], m.get("prior"))
-            entry["methods"].setdefault(method, {}).update({g["seed"]: g[METRIC] for g in m["per_goal"]})
+                c = m["cem"]
+                method = oracle_label(c["samples"], c["iterations"], m.get("prior"), METRIC, c.get("elites", 4),
+                                      c.get("seed", 0), c.get("keep_elites", 0))
+            seen = entry["_seen"].setdefault(method, (method_settings(res, m), source(res)))
+            if diff := differences(seen[0], method_settings(res, m)):
+                raise ValueError(f"suite {name}: {method!r} means other settings in {seen[1]} than in {source(res)} "
+                                 f"({'; '.join(diff[:4])}): give one run --plan.label=NAME (deform-eval), or evaluate "
+                                 "the checkpoints in one deform-eval, so that each name is one method")
+            values = entry["methods"].setdefault(method, {})
             for g in m["per_goal"]:
+                if g["seed"] in values and not np.isclose(values[g["seed"]], g[METRIC], rtol=1e-6, atol=0):
+                    raise ValueError(f"suite {name}: {method!r} on goal seed {g['seed']}: {METRIC} "
+                                     f"{values[g['seed']]:.6f} in {entry['_from'][method, g['seed']]} but "
+                                     f"{g[METRIC]:.6f} in {source(res)}, with the same settings: pass one of the two")
+                values[g["seed"]] = g[METRIC]
+                entry["_from"][method, g["seed"]] = source(res)
                 if "cem_costs" in g:  # position 0: the prior's best (NaN without one), then iteration 1, 2 ...
                     start = np.nan if g.get("prior_cost") is None else g["prior_cost"]
                     entry["traces"].setdefault(method, {})[g["seed"]] = np.fmin.accumulate([start, *g["cem_costs"]])
+    for entry in suites.values():
+        for key in ("_seen", "_from", "_physics"):
+            entry.pop(key, None)
     return suites
 
 
@@ -121,9 +183,10 @@ def quality_rows(suite: dict) -> list[dict]:
     return rows
 
 
-def quality_table(all_results: list[dict]) -> str:
+def quality_table(suites: dict[str, dict]) -> str:
+    """suites: collect_by_suite's."""
     out = []
-    for name, suite in collect_by_suite(all_results).items():
+    for name, suite in suites.items():
         m = suite["methods"]
         out.append(f"### suite {name} ({len(suite['seeds'])} goals)\n")
         if "noop" not in m:
@@ -151,10 +214,10 @@ def quality_table(all_results: list[dict]) -> str:
     return "\n".join(out)
 
 
-def per_goal_table(all_results: list[dict]) -> str:
+def per_goal_table(suites: dict[str, dict]) -> str:
     """Every goal an oracle ran on: no-op's distance, each oracle's and each configuration's over it."""
     out = []
-    for name, suite in collect_by_suite(all_results).items():
+    for name, suite in suites.items():
         m = suite["methods"]
         orc = oracles(m)
         goals = sorted({g for o in orc for g in m[o]} & set(m.get("noop", {})))
@@ -174,10 +237,10 @@ def per_goal_table(all_results: list[dict]) -> str:
     return "\n".join(out)
 
 
-def plot_traces(all_results: list[dict], path: Path) -> Path | None:
+def plot_traces(suites: dict[str, dict], path: Path) -> Path | None:
     """Per suite: each oracle's best cost so far / noop per CEM iteration (0 = the prior's best, when it
     scored one), a line per goal; each configuration's mean distance / noop on that goal at the right."""
-    suites = {n: s for n, s in collect_by_suite(all_results).items() if s["traces"] and "noop" in s["methods"]}
+    suites = {n: s for n, s in suites.items() if s["traces"] and "noop" in s["methods"]}
     if not suites:
         return None
     import matplotlib
@@ -221,7 +284,8 @@ def from_oracle_bound(data: dict) -> list[dict]:
         per_goal = [{"seed": r["seed"], METRIC: r["oracle_chamfer_l2"]}
                     | {k: r[k] for k in ("cem_costs", "prior_cost") if k in r} for r in rows.values()]
         b = data["budget"]
-        name = oracle_label(b["samples"], b["iterations"], b.get("prior"), data.get("cost", METRIC))
+        name = oracle_label(b["samples"], b["iterations"], b.get("prior"), data.get("cost", METRIC), b.get("elites", 4),
+                            keep_elites=b.get("keep_elites", 0))
         out.append({"goal_set": {"seeds": [r["seed"] for r in rows.values()], "min_grips": meta["min_grips"],
                                  "max_grips": meta["max_grips"], "suite": suite_of(meta)},
                     "methods": {name: {"per_goal": per_goal}}})
@@ -252,12 +316,16 @@ def main(argv: list[str] | None = None) -> None:
         if not p.is_file():
             raise SystemExit(f"{p}: no such results.json (run deform-eval first)")
         data = json.loads(p.read_text())
-        results += from_oracle_bound(data) if "budget" in data else [data]
-    print(quality_table(results))
+        results += [r | {"_source": str(p)} for r in (from_oracle_bound(data) if "budget" in data else [data])]
+    try:
+        suites = collect_by_suite(results)
+    except ValueError as e:
+        raise SystemExit(f"error: {e}") from None
+    print(quality_table(suites))
     if a.per_goal:
-        print(per_goal_table(results))
+        print(per_goal_table(suites))
     if a.plot:
-        done = plot_traces(results, Path(a.plot))
+        done = plot_traces(suites, Path(a.plot))
         print(f"wrote {done}" if done else f"--plot {a.plot}: no oracle with a per-iteration trace and no-op on its goals")
 
 

@@ -1,11 +1,13 @@
 """eval.seeds: mean and std over training seeds, grouped by encoder, and the quality bar line;
-eval.quality: the oracle's own JSON joins the suite it was run on."""
+eval.quality: the oracle's own JSON joins the suite it was run on, and results that do not pair are refused."""
 
 import contextlib
 import io
 import json
+from pathlib import Path
 
 import numpy as np
+import pytest
 
 from eval.quality import collect_by_suite, from_oracle_bound
 from eval.quality import main as quality_main
@@ -77,3 +79,58 @@ def test_oracle_bound_json_joins_the_suite_it_was_run_on(tmp_path):
     assert png.stat().st_size > 10_000 and f"wrote {png}" in lines
     trace = collect_by_suite(from_oracle_bound(json.loads(primed.read_text())))["in_horizon"]["traces"]
     np.testing.assert_allclose(trace["oracle[16x3+prior]"][3_000_000], [0.02, 0.02, 0.01, 0.008])  # best so far
+
+
+def test_results_that_do_not_pair_are_refused_by_name(tmp_path):
+    """eval.quality merges results files per goal: it must never put two different methods under one
+    name (the same checkpoint planned 16 x 20 and 16 x 40 without --plan.label), pair goals simulated in
+    other physics, or keep one of two disagreeing measurements of one goal. Each is an error naming both
+    files and what differs; the same file twice, or an older file lacking a setting, still merges."""
+    seeds = [3_000_000, 3_000_001]
+    physics = {"sim": {"n_particles": 3000, "num_threads": 1}, "grip": {"length": 0.04}, "image_size": 64}
+
+    def write(name, cds, iterations=20, config=None, oracle_elites=None):
+        per_goal = [{"seed": s, "chamfer_l2": cd} for s, cd in zip(seeds, cds, strict=True)]
+        methods = {"noop": {"kind": "noop", "per_goal": [{"seed": s, "chamfer_l2": 0.04} for s in seeds]},
+                   "deform_wm[learned]": {"kind": "policy", "checkpoint": "ckpt", "per_goal": per_goal,
+                                          "cem": {"samples": 16, "iterations": iterations, "elites": 4}}}
+        if oracle_elites is not None:
+            methods["oracle"] = {"kind": "oracle", "per_goal": per_goal, "scenes": oracle_elites,
+                                 "cem": {"samples": 16, "iterations": 5, "elites": oracle_elites, "seed": 0}}
+        path = tmp_path / f"{name}.json"
+        path.write_text(json.dumps({"config": physics | {"mpc": False, "plan_seed": 0} | (config or {}),
+                                    "goal_set": {"seeds": seeds, "min_grips": 3, "max_grips": 3, "suite": "in_horizon"},
+                                    "methods": methods}))
+        return str(path)
+
+    def table(*paths):
+        with contextlib.redirect_stdout(io.StringIO()) as out:
+            quality_main(list(paths))
+        return out.getvalue()
+
+    a = write("a", [0.02, 0.03])
+    assert table(a, a) == table(a)  # the same results twice: nothing to tell apart
+    older = tmp_path / "older.json"  # a file from before the plan seed and the physics were recorded
+    data = json.loads(Path(a).read_text())
+    data["config"] = {"mpc": False}
+    older.write_text(json.dumps(data))
+    assert "| deform_wm[learned] | 1 |" in table(a, str(older))
+    # the camera and the thread count change the images and the time, not the physics
+    assert table(a, write("camera", [0.02, 0.03], config={"image_size": 224, "sim": {"n_particles": 3000}})) == table(a)
+
+    refusals = {write("b", [0.01, 0.03], iterations=40): ("iterations: 20 vs 40", "--plan.label=NAME"),
+                write("c", [0.02, 0.03], config={"mpc": True}): ("mpc: False vs True",),
+                write("d", [0.02, 0.025]): ("goal seed 3000001", "0.030000", "0.025000"),
+                write("e", [0.02, 0.03], config={"sim": {"n_particles": 10000}}): ("sim.n_particles: 3000 vs 10000",
+                                                                                   "different physics")}
+    for path, expected in refusals.items():
+        with pytest.raises(SystemExit) as e:
+            table(a, path)
+        assert a in str(e.value) and path in str(e.value), e.value
+        for text in expected:
+            assert text in str(e.value), e.value
+
+    # two oracle searches that differ in their elites are two columns, not one merged figure
+    lines = table(write("f", [0.02, 0.03], oracle_elites=4), write("g", [0.02, 0.03], oracle_elites=8)).splitlines()
+    header = next(line for line in lines if line.startswith("| configuration"))
+    assert "| / oracle[16x5 elites 8] | / oracle[16x5] |" in header

@@ -322,7 +322,7 @@ def test_deform_eval_both_suites_with_oracle_writes_paired_quality(tmp_path):
     assert len(oracle["per_goal"][0]["cem_costs"]) == 1 and oracle["per_goal"][0]["grips_simulated"] == 4
     assert oracle["mean"]["chamfer_l2"] < ih["methods"]["noop"]["mean"]["chamfer_l2"]  # 4 tries at 1 grip
     quality = (out / "quality.md").read_text()
-    assert "### suite in_horizon" in quality and "### suite ood" in quality and "| oracle[4x1] |" in quality
+    assert "### suite in_horizon" in quality and "### suite ood" in quality and "| oracle[4x1 elites 2] |" in quality
     assert "### suite in_horizon: per goal" in quality and (out / "quality.png").stat().st_size > 10_000
     # reuse the same goals: --goals.path names the earlier run's folder
     again = run_cli(["--goals.suite=both", f"--goals.path={out}", f"--output_dir={tmp_path / 'again'}",

@@ -54,12 +54,12 @@ def plan_jointly(policies, current_images, goal_images, horizon: int | None = No
 
 
 class JointPlanner:
-    """Several policies as one planner with a policy's ``plan()`` and ``config`` (the first one's,
-    which drives CEM), so deform-eval runs it like any checkpoint, open loop or with MPC."""
+    """Several policies as one planner with a policy's ``plan()``, ``config`` and ``device`` (the first
+    one's, which drives CEM), so deform-eval runs it like any checkpoint, open loop or with MPC."""
 
     def __init__(self, policies):
         check_members(policies)
-        self.policies, self.config = list(policies), policies[0].config
+        self.policies, self.config, self.device = list(policies), policies[0].config, policies[0].device
 
     def plan(self, current_images, goal_images, horizon: int | None = None) -> tuple[np.ndarray, dict]:
         return plan_jointly(self.policies, current_images, goal_images, horizon)
