@@ -95,7 +95,7 @@ class PlanArgs:
     samples: int | None = None  # CEM overrides; None: the checkpoint's values
     iterations: int | None = None
     elites: int | None = None
-    keep_elites: int | None = None  # policy.cem_keep_elites override: elites that compete again in the next iteration
+    keep_elites: int | None = None  # policy.cem_keep_elites override: elites that compete again in the next iteration (0: classic CEM)
     cost_pool: int | None = None  # policy.cem_cost_pool override (patch window averaged before the cost)
     cost_levels: int | None = None  # policy.cem_cost_levels override (pyramid of windows pool, 2 pool, ...)
     cost_space: str | None = None  # policy.cem_cost_space override: "latent" | "decoded" (the patch decoder's pixels)
@@ -258,9 +258,10 @@ def load_policy(ckpt: Path, args: EvalConfig):
     c.cem_samples = c.cem_samples if p.samples is None else p.samples
     c.cem_iterations = c.cem_iterations if p.iterations is None else p.iterations
     c.cem_elites = min(c.cem_elites if p.elites is None else p.elites, c.cem_samples)
-    c.cem_keep_elites = min(c.cem_keep_elites, c.cem_elites) if p.keep_elites is None else p.keep_elites
-    if not 0 <= c.cem_keep_elites <= c.cem_elites:
-        raise ValueError(f"--plan.keep_elites={c.cem_keep_elites}: expected 0..elites={c.cem_elites} (of {ckpt})")
+    if p.keep_elites is not None:
+        c.cem_keep_elites = p.keep_elites
+    if not 0 <= c.kept_elites() <= c.cem_elites:
+        raise ValueError(f"--plan.keep_elites={c.kept_elites()}: expected 0..elites={c.cem_elites} (of {ckpt})")
     c.cem_cost_pool = c.cem_cost_pool if p.cost_pool is None else p.cost_pool
     if not 1 <= c.cem_cost_pool <= c.patches_per_side:
         raise ValueError(f"--plan.cost_pool={c.cem_cost_pool}: expected 1..{c.patches_per_side} "
@@ -453,7 +454,7 @@ def planner_settings(c, horizon: int, device) -> dict:
 
     prior = c.cem_prior_actions if c.cem_prior else []
     return {"samples": c.cem_samples, "iterations": c.cem_iterations, "elites": c.cem_elites,
-            "keep_elites": c.cem_keep_elites, "horizon": horizon,
+            "keep_elites": c.kept_elites(), "horizon": horizon,
             "init_std": c.cem_init_std, "min_std": c.cem_min_std, "momentum": c.cem_momentum, "cost": c.cem_cost,
             "pick": c.cem_pick, "cost_pool": c.cem_cost_pool, "cost_levels": c.cem_cost_levels,
             "cost_space": c.cem_cost_space, "disagreement_weight": c.cem_disagreement_weight,

@@ -57,7 +57,7 @@ def test_results_json(open_loop, artefacts):
     assert all(len(g["actions"]) == 1 for g in wm["per_goal"])
     assert all(len(g["actions"]) == 2 for g in replay["per_goal"])  # the goal's own 2 grips
     assert wm["mean"]["plan_time_s"] > 0 and wm["mean"]["final_latent_cost"] is not None
-    assert wm["cem"] == {"samples": 4, "iterations": 2, "elites": 2, "keep_elites": 0, "cost_pool": 2, "cost_levels": 1,
+    assert wm["cem"] == {"samples": 4, "iterations": 2, "elites": 2, "keep_elites": 2, "cost_pool": 2, "cost_levels": 1,
                          "cost_space": "latent", "horizon": 1, "prior": 0, "prior_digest": None, "init_std": 1.0,
                          "min_std": 0.05, "momentum": 0.0, "cost": "final", "pick": "best", "disagreement_weight": 0.0,
                          "uncertainty_weight": 0.0, "bf16": wm["cem"]["bf16"]}  # every planner setting, for eval.quality

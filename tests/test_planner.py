@@ -270,6 +270,17 @@ def test_checkpoints_from_before_the_prior_load_without_it(tmp_path):
     old.plan(np.zeros((1, 224, 224, 3), np.uint8), np.zeros((1, 224, 224, 3), np.uint8))  # plans as before
 
 
+def test_new_policies_keep_every_elite_and_older_checkpoints_plan_classic_cem(tmp_path):
+    policy = DeformWMPolicy(tiny_config(cem_prior=False))
+    assert policy.config.cem_keep_elites is None and policy.config.kept_elites() == policy.config.cem_elites
+    policy.save_pretrained(tmp_path)
+    assert DeformWMPolicy.from_pretrained(tmp_path).config.kept_elites() == policy.config.cem_elites
+    cfg = json.loads((tmp_path / "config.json").read_text())
+    del cfg["cem_keep_elites"]  # saved before the field: it planned with classic CEM, and still does
+    (tmp_path / "config.json").write_text(json.dumps(cfg))
+    assert DeformWMPolicy.from_pretrained(tmp_path).config.kept_elites() == 0
+
+
 def test_select_action_and_plan_agree_from_a_fresh_episode(policy):
     """deform-eval plans with plan(), lerobot-eval with select_action (history, warm start): from the
     same state, a fresh episode, both must give the same grips."""

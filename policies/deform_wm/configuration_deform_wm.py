@@ -131,8 +131,10 @@ class DeformWMConfig(PreTrainedConfig):
     cem_iterations: int = 20
     cem_elites: int = 4
     # The best K elites of an iteration compete again in the next at their known cost (iCEM's elite
-    # reuse; planner.py): 0 is classic CEM, which refits from each iteration's new samples alone.
-    cem_keep_elites: int = 0
+    # reuse; planner.py). None: all cem_elites of them (the default since 2026-12-20, measured in the
+    # policy README); 0: classic CEM, which refits from each iteration's new samples alone, as
+    # checkpoints saved before the field plan.
+    cem_keep_elites: int | None = None
     cem_init_std: float = 1.0  # in normalised action space, where the dataset range is [-1, 1]
     cem_min_std: float = 0.05
     cem_momentum: float = 0.0  # fraction of the previous mean/std kept at each update
@@ -219,8 +221,9 @@ class DeformWMConfig(PreTrainedConfig):
             raise ValueError(
                 f"policy.cem_elites={self.cem_elites}: expected 1..cem_samples={self.cem_samples}"
             )
-        if not 0 <= self.cem_keep_elites <= self.cem_elites:
-            raise ValueError(f"policy.cem_keep_elites={self.cem_keep_elites}: expected 0..cem_elites={self.cem_elites}")
+        if self.cem_keep_elites is not None and not 0 <= self.cem_keep_elites <= self.cem_elites:
+            raise ValueError(f"policy.cem_keep_elites={self.cem_keep_elites}: expected 0..cem_elites={self.cem_elites} "
+                             "or null (all of them)")
         if self.n_history < 1 or self.horizon < 1:
             raise ValueError(f"policy.n_history={self.n_history}, horizon={self.horizon}: expected >= 1")
         if not 1 <= self.n_action_steps <= self.horizon:
@@ -308,6 +311,10 @@ class DeformWMConfig(PreTrainedConfig):
         return CosineDecayWithWarmupSchedulerConfig(
             num_warmup_steps=round(self.optimizer_warmup_fraction * horizon), num_decay_steps=horizon,
             peak_lr=self.optimizer_lr, decay_lr=self.optimizer_lr * self.optimizer_final_lr_fraction)
+
+    def kept_elites(self) -> int:
+        """cem_keep_elites resolved: None keeps every elite."""
+        return self.cem_elites if self.cem_keep_elites is None else self.cem_keep_elites
 
     def validate_features(self) -> None:
         if self.image_key not in self.image_features:

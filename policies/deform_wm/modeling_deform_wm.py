@@ -58,7 +58,7 @@ from .simulator_meta import (CHECKPOINT_SIM_FILE, DATASET_SIM_FILE, cell_centres
 
 
 # config fields added after checkpoints were first saved -> the value those checkpoints behave as
-LEGACY_DEFAULTS = {"temporal_anchor": "last", "cem_prior": False}
+LEGACY_DEFAULTS = {"temporal_anchor": "last", "cem_prior": False, "cem_keep_elites": 0}
 
 
 def embedding_std(z: Tensor) -> Tensor:
@@ -155,7 +155,8 @@ class DeformWMPolicy(PreTrainedPolicy):
         config_file = Path(pretrained_name_or_path) / "config.json"
         saved = json.loads(config_file.read_text()) if config_file.is_file() else None
         # Fields a checkpoint saved before they existed must not take today's default (also when
-        # make_policy passes the config): it was trained last-anchored, and it holds no prior.
+        # make_policy passes the config): it was trained last-anchored, holds no prior, and planned
+        # with classic CEM.
         legacy = {} if saved is None else {k: v for k, v in LEGACY_DEFAULTS.items() if k not in saved}
         if saved is not None and kwargs.get("config") is None:
             kwargs["config"] = DeformWMConfig.from_pretrained(pretrained_name_or_path)
@@ -514,7 +515,7 @@ class DeformWMPolicy(PreTrainedPolicy):
         return cem_plan(cost_fn, b, horizon, len(cfg.action_low), samples=cfg.cem_samples,
                         iterations=cfg.cem_iterations, elites=cfg.cem_elites, init_mean=init_mean,
                         init_std=cfg.cem_init_std, min_std=cfg.cem_min_std, momentum=cfg.cem_momentum,
-                        pick=cfg.cem_pick, device=self.device, generator=gen, keep_elites=cfg.cem_keep_elites,
+                        pick=cfg.cem_pick, device=self.device, generator=gen, keep_elites=cfg.kept_elites(),
                         prior=self._prior_proposals(b, horizon, init_mean) if cfg.cem_prior else None)
 
     @torch.no_grad()

@@ -259,7 +259,7 @@ def write_model_card(pretrained_dir: Path, cfg, curves: dict, facts: dict) -> Pa
         ("train_bf16", precision), ("dataset", f"{cfg.dataset.repo_id} ({cfg.dataset.root})"),
         ("train episodes", len(cfg.dataset.episodes or [])),
         ("CEM", f"{p.cem_samples} samples x {p.cem_iterations} iterations, top-{p.cem_elites}, horizon {p.horizon}, "
-                + (f"the best {p.cem_keep_elites} elites kept, " if p.cem_keep_elites else "")
+                + (f"the best {p.kept_elites()} elites kept, " if p.kept_elites() else "")
                 + f"{p.cem_cost_space} cost on {p.cem_cost_pool} x {p.cem_cost_pool} patch averages"
                 + (f" and {p.cem_cost_levels - 1} coarser levels" if p.cem_cost_levels > 1 else "")
                 + (f", plus {p.cem_disagreement_weight} x the members' variance" if p.ensemble_size > 1 else "")
