@@ -96,41 +96,42 @@ def collect_by_suite(all_results: list[dict]) -> dict[str, dict]:
     name must mean the same settings in every file, and a goal measured twice must measure the same;
     otherwise a ValueError names both files and what differs."""
     suites: dict[str, dict] = {}
+    physics_of: dict[str, tuple] = {}  # suite -> (physics, file)
+    seen: dict[tuple, tuple] = {}  # (suite, method) -> (settings, file)
+    origin: dict[tuple, str] = {}  # (suite, method, goal seed) -> file
     for res in all_results:
-        name = suite_name(res)
-        entry = suites.setdefault(name, {"seeds": set(), "methods": {}, "traces": {}, "_seen": {}, "_from": {}})
+        name, src = suite_name(res), source(res)
+        entry = suites.setdefault(name, {"seeds": set(), "methods": {}, "traces": {}})
         entry["seeds"] |= set(res["goal_set"]["seeds"])
         physics = {k: {f: x for f, x in v.items() if f not in _NOT_PHYSICS}
                    for k, v in res.get("config", {}).items() if k in PHYSICS_KEYS}
         if physics:
-            first = entry.setdefault("_physics", (physics, source(res)))
+            first = physics_of.setdefault(name, (physics, src))
             if diff := differences(first[0], physics):
-                raise ValueError(f"suite {name}: {first[1]} and {source(res)} ran the same goal seeds in different "
+                raise ValueError(f"suite {name}: {first[1]} and {src} ran the same goal seeds in different "
                                  f"physics ({'; '.join(diff[:4])}): their results do not pair per goal")
         for method, m in res["methods"].items():
             if m.get("kind") == "oracle":  # deform-eval's oracle: named by its search
                 c = m["cem"]
                 method = oracle_label(c["samples"], c["iterations"], m.get("prior"), METRIC, c.get("elites", 4),
                                       c.get("seed", 0), c.get("keep_elites", 0))
-            seen = entry["_seen"].setdefault(method, (method_settings(res, m), source(res)))
-            if diff := differences(seen[0], method_settings(res, m)):
-                raise ValueError(f"suite {name}: {method!r} means other settings in {seen[1]} than in {source(res)} "
+            settings = method_settings(res, m)
+            earlier = seen.setdefault((name, method), (settings, src))
+            if diff := differences(earlier[0], settings):
+                raise ValueError(f"suite {name}: {method!r} means other settings in {earlier[1]} than in {src} "
                                  f"({'; '.join(diff[:4])}): give one run --plan.label=NAME (deform-eval), or evaluate "
                                  "the checkpoints in one deform-eval, so that each name is one method")
             values = entry["methods"].setdefault(method, {})
             for g in m["per_goal"]:
                 if g["seed"] in values and not np.isclose(values[g["seed"]], g[METRIC], rtol=1e-6, atol=0):
                     raise ValueError(f"suite {name}: {method!r} on goal seed {g['seed']}: {METRIC} "
-                                     f"{values[g['seed']]:.6f} in {entry['_from'][method, g['seed']]} but "
-                                     f"{g[METRIC]:.6f} in {source(res)}, with the same settings: pass one of the two")
+                                     f"{values[g['seed']]:.6f} in {origin[name, method, g['seed']]} but "
+                                     f"{g[METRIC]:.6f} in {src}, with the same settings: pass one of the two")
                 values[g["seed"]] = g[METRIC]
-                entry["_from"][method, g["seed"]] = source(res)
+                origin[name, method, g["seed"]] = src
                 if "cem_costs" in g:  # position 0: the prior's best (NaN without one), then iteration 1, 2 ...
                     start = np.nan if g.get("prior_cost") is None else g["prior_cost"]
                     entry["traces"].setdefault(method, {})[g["seed"]] = np.fmin.accumulate([start, *g["cem_costs"]])
-    for entry in suites.values():
-        for key in ("_seen", "_from", "_physics"):
-            entry.pop(key, None)
     return suites
 
 
