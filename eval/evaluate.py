@@ -178,11 +178,32 @@ class Resolved:
     goals_spec: dict
 
 
+def checkpoint_step(ckpt: Path) -> tuple[int | None, int | None]:
+    """(the training step a pretrained_model folder was saved at, the steps its run was set to), each
+    None where the files that say it (training_state/training_step.json, train_config.json) are absent."""
+    def read(path: Path, key: str) -> int | None:
+        try:
+            return int(json.loads(path.read_text())[key])
+        except (OSError, ValueError, KeyError, TypeError):
+            return None
+
+    return read(ckpt.parent / "training_state" / "training_step.json", "step"), read(ckpt / "train_config.json", "steps")
+
+
 def resolve_checkpoint(path: str) -> Path:
-    """A training output folder, a checkpoints/<step> folder or a pretrained_model folder."""
+    """A training output folder, a checkpoints/<step> folder or a pretrained_model folder. A training
+    folder means its finished model: while the run trains (or after it stopped early) checkpoints/last
+    is an intermediate checkpoint, which is evaluated only when named by its step."""
     p = Path(path)
     for cand in (p, p / "pretrained_model", p / "checkpoints" / "last" / "pretrained_model"):
         if (cand / "config.json").is_file() and (cand / "model.safetensors").is_file():
+            step, steps = checkpoint_step(cand)
+            if cand.parent.name == "last" and step is not None and steps is not None and step < steps:
+                raise ValueError(
+                    f"--policy.path={path}: its checkpoints/last is step {step} of the run's {steps} "
+                    f"({cand / 'train_config.json'}): the run is still training or stopped early. Wait for "
+                    f"checkpoints/{steps:06d}, or pass {cand.parent.parent / f'{step:06d}'} to evaluate "
+                    f"that checkpoint on purpose")
             return cand
     raise FileNotFoundError(
         f"--policy.path={path}: no checkpoint there (expected config.json and model.safetensors in it, "
@@ -443,8 +464,9 @@ def policy_method(name: str, ckpt: Path, policy, horizon: int) -> Method:
         return (plan_mpc if s.mpc else plan_open_loop)(policy, name, goal_set, executor, s)
 
     c = policy.config
-    return Method(name, run, {"kind": "policy", "checkpoint": str(ckpt), "encoder": c.encoder,
-                              "cem": planner_settings(c, horizon, policy.device)})
+    step, steps = checkpoint_step(ckpt)
+    return Method(name, run, {"kind": "policy", "checkpoint": str(ckpt), "step": step, "steps": steps,
+                              "encoder": c.encoder, "cem": planner_settings(c, horizon, policy.device)})
 
 
 def planner_settings(c, horizon: int, device) -> dict:

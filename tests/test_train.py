@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 import torch
 
 from tests.wm_fixtures import IMAGE_KEY, TINY_FLAGS, tiny_config, tiny_grip_dataset, tiny_real_export  # noqa: F401
@@ -126,6 +127,20 @@ def test_deform_train_writes_curves_and_card(tiny_real_export, tmp_path):
     assert "| `ensemble_size` | `1` |" in card and "members' variance" not in card
     windows = json.loads((out / "checkpoints" / "last" / "pretrained_model" / "config.json").read_text())["cem_prior_actions"]
     assert f"latent cost on 2 x 2 patch averages, first the {len(windows)} training grip sequences" in card
+    # deform-eval takes a run folder for its finished model, and refuses it while checkpoints/last is
+    # an intermediate one (the run still training: last points at its newest save), naming the step
+    from eval.evaluate import checkpoint_step, resolve_checkpoint
+
+    last = out / "checkpoints" / "last"
+    assert resolve_checkpoint(str(out)) == last / "pretrained_model" and checkpoint_step(last / "pretrained_model") == (6, 6)
+    last.unlink()
+    last.symlink_to("000003")
+    with pytest.raises(ValueError, match=r"checkpoints/last is step 3 of the run's 6 .* Wait for checkpoints/000006, "
+                                         r"or pass .*checkpoints/000003 to evaluate that checkpoint on purpose"):
+        resolve_checkpoint(str(out))
+    assert checkpoint_step(resolve_checkpoint(str(out / "checkpoints" / "000003"))) == (3, 6)
+    last.unlink()
+    last.symlink_to("000006")
     # resumed as with lerobot-train: lerobot's own train_config.json, and the curves grow by the new checkpoint
     run([str(BIN / "deform-train"), f"--config_path={out / 'checkpoints/last/pretrained_model/train_config.json'}",
          "--resume=true", "--steps=9"], cwd=tmp_path)
