@@ -45,7 +45,8 @@ def main() -> None:
     ap.add_argument("--samples", type=int, default=16)
     ap.add_argument("--iterations", type=int, default=5)
     ap.add_argument("--elites", type=int, default=4)
-    ap.add_argument("--keep_elites", type=int, default=0, help="elites that compete again in the next iteration")
+    ap.add_argument("--keep_elites", type=int, default=None, help="elites that compete again in the next "
+                    "iteration (default: every elite, as the policy's planner; 0: classic CEM)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--scenes", type=int, default=16, help="candidates simulated at once")
     ap.add_argument("--latent_cost", metavar="CHECKPOINT", help="score by this policy's latent cost of the "
@@ -67,8 +68,8 @@ def main() -> None:
     out = Path(a.out)
     results = json.loads(out.read_text()) if out.is_file() else {}
     machine = f"{platform.processor() or platform.machine()}, {a.threads} Taichi thread(s), {args.scenes} scenes"
-    budget = {"samples": a.samples, "iterations": a.iterations, "elites": a.elites, "horizon": a.horizon} | (
-        {"keep_elites": a.keep_elites} if a.keep_elites else {}) | (
+    budget = {"samples": a.samples, "iterations": a.iterations, "elites": a.elites, "horizon": a.horizon,
+              "keep_elites": args.kept_elites()} | (
         {"prior": a.prior, "prior_windows": len(prior)} if prior is not None else {})
     cost_name = (f"latent cost of {a.latent_cost}" if policy else "image_mse" if a.image_cost else
                  "height_mse" if a.height_cost else "chamfer_l2")

@@ -581,7 +581,7 @@ def oracle_method(args: OracleArgs) -> Method:
         return runs
 
     return Method("oracle", run, {"kind": "oracle", "cem": {"samples": args.samples, "iterations": args.iterations,
-                                                            "elites": args.elites, "keep_elites": args.keep_elites,
+                                                            "elites": args.elites, "keep_elites": args.kept_elites(),
                                                             "seed": args.seed},
                                              "scenes": min(args.scenes, args.samples), "prior": args.prior})
 

@@ -32,12 +32,18 @@ class OracleArgs:
     samples: int = 16
     iterations: int = 5
     elites: int = 4
-    keep_elites: int = 0  # elites that compete again in the next iteration (the policy's cem_keep_elites)
+    # elites that compete again in the next iteration; None: every elite, as the policy's default
+    # cem_keep_elites, so that model / oracle compares one search (0: classic CEM, the default until 2026-12-20)
+    keep_elites: int | None = None
     seed: int = 0
     scenes: int = 16  # candidates simulated at once (a scene axis in the kernels); <= samples is used
     # A deform-export dataset whose train-split grip windows are scored first, as policy.cem_prior
     # does for the world model: the bound of a planner with the data prior (+ P x horizon grips).
     prior: str | None = None
+
+    def kept_elites(self) -> int:
+        """keep_elites resolved: None keeps every elite."""
+        return self.elites if self.keep_elites is None else self.keep_elites
 
     def validate(self) -> None:
         for name in ("samples", "iterations", "elites", "scenes"):
@@ -45,7 +51,7 @@ class OracleArgs:
                 raise ValueError(f"--oracle.{name}={getattr(self, name)}: expected >= 1")
         if self.elites > self.samples:
             raise ValueError(f"--oracle.elites={self.elites}: expected <= --oracle.samples={self.samples}")
-        if not 0 <= self.keep_elites <= self.elites:
+        if not 0 <= self.kept_elites() <= self.elites:
             raise ValueError(f"--oracle.keep_elites={self.keep_elites}: expected 0..--oracle.elites={self.elites}")
         if self.prior is not None and not (Path(self.prior) / "meta" / "info.json").is_file():
             raise FileNotFoundError(f"--oracle.prior={self.prior}: not a LeRobot dataset (no meta/info.json); "
@@ -147,7 +153,7 @@ def oracle_plan(sim, start, goal_particles: np.ndarray, horizon: int, args: Orac
     gen = torch.Generator().manual_seed(args.seed)
     proposals = None if prior is None else torch.from_numpy(2 * (prior - lo) / (hi - lo) - 1)[None]
     res = cem_plan(cost_fn, 1, horizon, 4, samples=args.samples, iterations=args.iterations, elites=args.elites,
-                   generator=gen, prior=proposals, keep_elites=args.keep_elites)
+                   generator=gen, prior=proposals, keep_elites=args.kept_elites())
     sim.restore(start)
     return {"actions": to_world(res.best_actions[0]), "cost": float(res.best_cost[0]),
             "cem_costs": res.iteration_costs[0].numpy(), "grips_simulated": simulated,

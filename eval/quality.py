@@ -49,10 +49,12 @@ def suite_name(results: dict) -> str:
 
 
 def oracle_label(samples: int, iterations: int, prior=None, cost: str = METRIC, elites: int = 4, seed: int = 0,
-                 keep_elites: int = 0) -> str:
+                 keep_elites: int | None = None) -> str:
     """The name an oracle's search goes by in the tables: oracle[16x20], oracle[16x20+prior], and with
-    settings other than the defaults their values: oracle[16x20 elites 8 seed 1]."""
-    extra = "".join(f" {k} {v}" for k, v, default in (("elites", elites, 4), ("keep_elites", keep_elites, 0),
+    settings other than the defaults their values: oracle[16x20 elites 8 seed 1]. The default keeps every
+    elite (the planner's default); results that do not record keep_elites ran classic CEM (keep_elites 0)."""
+    keep_elites = elites if keep_elites is None else keep_elites
+    extra = "".join(f" {k} {v}" for k, v, default in (("elites", elites, 4), ("keep_elites", keep_elites, elites),
                                                        ("seed", seed, 0)) if v != default)
     return f"oracle[{samples}x{iterations}{'+prior' if prior else ''}{extra}{'' if cost == METRIC else ' ' + cost}]"
 

@@ -165,17 +165,18 @@ for pair in px196:px196_prior d210px196:d210px196_prior d500px196:d500px196_prio
 done
 # The physics oracle (16 x 5 on the first 5 goals of each suite; 16 x 20 on 2 in-horizon goals) and
 # the precision curve: ~4 min per goal at 16 x 5 and ~20 min at 16 x 20 here (2 threads, 16 scenes).
+# Classic CEM (--keep_elites 0), as measured: the oracle keeps every elite by default since 2026-12-20.
 G=$OUT/eval_baselines
 $BIN/python benchmarks/oracle_bound.py "$G/in_horizon/goals" "$G/ood/goals" --num 5 --iterations 5 --threads 2 \
-  --out "$OUT/oracle_16x5.json"
-$BIN/python benchmarks/oracle_bound.py "$G/in_horizon/goals" --num 2 --iterations 20 --threads 2 --out "$OUT/oracle_16x20.json"
+  --keep_elites 0 --out "$OUT/oracle_16x5.json"
+$BIN/python benchmarks/oracle_bound.py "$G/in_horizon/goals" --num 2 --iterations 20 --threads 2 --keep_elites 0 --out "$OUT/oracle_16x20.json"
 # perfect dynamics, px196_s0's own cost (its latent cost of the true rendered images), 16 x 5
 $BIN/python benchmarks/oracle_bound.py "$G/in_horizon/goals" --num 5 --iterations 5 --threads 2 \
-  --latent_cost "$OUT/train/px196_s0" --out "$OUT/oracle_latent_px196s0.json"
+  --latent_cost "$OUT/train/px196_s0" --keep_elites 0 --out "$OUT/oracle_latent_px196s0.json"
 $BIN/python benchmarks/oracle_bound.py "$G/in_horizon/goals" --num 5 --iterations 5 --threads 2 --image_cost \
-  --out "$OUT/oracle_image.json"  # perfect dynamics, the pixel MSE of the true images
+  --keep_elites 0 --out "$OUT/oracle_image.json"  # perfect dynamics, the pixel MSE of the true images
 $BIN/python benchmarks/oracle_bound.py "$G/in_horizon/goals" --num 5 --iterations 5 --threads 2 --height_cost \
-  --out "$OUT/oracle_height.json"  # perfect dynamics, the MSE of the true height maps (a depth camera)
+  --keep_elites 0 --out "$OUT/oracle_height.json"  # perfect dynamics, the MSE of the true height maps (a depth camera)
 for suite in in_horizon ood; do
   $BIN/python benchmarks/precision_curve.py "$G/$suite/goals" --num 15 --draws 2 --levels 0.025 0.05 0.1 0.15 0.3 \
     --threads 2 | tee "$OUT/precision_$suite.md"

@@ -39,14 +39,15 @@ def test_missing_the_bar_is_said():
 def test_oracle_bound_json_joins_the_suite_it_was_run_on(tmp_path):
     """benchmarks/oracle_bound.py's JSON names goal folders, whose goals.json keeps the seed base and grip
     counts but not the suite's name: its oracle must land in deform-eval's suite of the same goals. Oracles
-    of different searches get a column each, never one merged figure."""
+    of different searches get a column each, never one merged figure; a file that does not record
+    keep_elites (written before elite reuse) is named as the classic search it ran."""
     goals = tmp_path / "goals"
     goals.mkdir()
     (goals / "goals.json").write_text(json.dumps({"seed_base": 3_000_000, "min_grips": 3, "max_grips": 3}))
     oracle = tmp_path / "oracle.json"
-    oracle.write_text(json.dumps({"budget": {"samples": 16, "iterations": 5}, "cost": "chamfer_l2", str(goals): {
+    oracle.write_text(json.dumps({"budget": {"samples": 16, "iterations": 5, "keep_elites": 4}, "cost": "chamfer_l2", str(goals): {
         "0": {"seed": 3_000_000, "oracle_chamfer_l2": 0.010}, "1": {"seed": 3_000_001, "oracle_chamfer_l2": 0.030}}}))
-    primed = tmp_path / "primed.json"  # the same search with a data prior, on goal 0 only, with its trace
+    primed = tmp_path / "primed.json"  # a classic search with a data prior, on goal 0 only, with its trace
     primed.write_text(json.dumps({"budget": {"samples": 16, "iterations": 3, "prior": "data"}, "cost": "chamfer_l2",
                                   str(goals): {"0": {"seed": 3_000_000, "oracle_chamfer_l2": 0.008, "prior_cost": 0.02,
                                                      "cem_costs": [0.03, 0.01, 0.008]}}}))
@@ -70,7 +71,7 @@ def test_oracle_bound_json_joins_the_suite_it_was_run_on(tmp_path):
         quality_main([str(results), str(oracle), str(primed), "--per_goal", f"--plot={png}"])
     lines = out.getvalue().splitlines()
     header = next(line for line in lines if line.startswith("| configuration"))
-    assert "| / oracle[16x3+prior] | / oracle[16x5] |" in header
+    assert "| / oracle[16x3+prior keep_elites 0] | / oracle[16x5] |" in header
     row = next(line for line in lines if line.startswith("| deform_wm[learned]@a"))
     assert "| 2.500 (1 goals) | 1.500 (2 goals) |" in row  # 0.02 / 0.008 on goal 0 alone
     goal0 = next(line for line in lines if line.startswith("| 3000000 |"))  # per goal: noop, oracles, model
@@ -78,7 +79,7 @@ def test_oracle_bound_json_joins_the_suite_it_was_run_on(tmp_path):
     assert next(line for line in lines if line.startswith("| 3000001 |")) == "| 3000001 | 0.0400 | - | 0.750 | 1.000 (1) |"
     assert png.stat().st_size > 10_000 and f"wrote {png}" in lines
     trace = collect_by_suite(from_oracle_bound(json.loads(primed.read_text())))["in_horizon"]["traces"]
-    np.testing.assert_allclose(trace["oracle[16x3+prior]"][3_000_000], [0.02, 0.02, 0.01, 0.008])  # best so far
+    np.testing.assert_allclose(trace["oracle[16x3+prior keep_elites 0]"][3_000_000], [0.02, 0.02, 0.01, 0.008])  # best so far
 
 
 def test_results_that_do_not_pair_are_refused_by_name(tmp_path):
@@ -96,7 +97,8 @@ def test_results_that_do_not_pair_are_refused_by_name(tmp_path):
                                           "cem": {"samples": 16, "iterations": iterations, "elites": 4}}}
         if oracle_elites is not None:
             methods["oracle"] = {"kind": "oracle", "per_goal": per_goal, "scenes": oracle_elites,
-                                 "cem": {"samples": 16, "iterations": 5, "elites": oracle_elites, "seed": 0}}
+                                 "cem": {"samples": 16, "iterations": 5, "elites": oracle_elites,
+                                         "keep_elites": oracle_elites, "seed": 0}}
         path = tmp_path / f"{name}.json"
         path.write_text(json.dumps({"config": physics | {"mpc": False, "plan_seed": 0} | (config or {}),
                                     "goal_set": {"seeds": seeds, "min_grips": 3, "max_grips": 3, "suite": "in_horizon"},
