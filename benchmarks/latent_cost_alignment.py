@@ -14,6 +14,11 @@ predicts the image wrongly" without any planning, in a few minutes:
     python benchmarks/latent_cost_alignment.py outputs/q/data60 outputs/q/goals_in_horizon outputs/q/goals_ood \
         --checkpoint outputs/q/train/px196_s0 --checkpoint outputs/q/train/first_s0
 
+With `--fit_metric STEPS` each checkpoint also gets a fitted metric: a small per-window MLP over its
+2 x 2-pooled patch latents, trained STEPS steps so that the RMS distance of two states' embeddings
+regresses their true Chamfer distance (random pairs of the ranked states, 512 particles each). It
+asks whether a cost learned for Chamfer ranks shapes better than the latent MSE the planner uses.
+
 Prints, per goal folder, the mean over goals of: the top-1 state's Chamfer distance / no-op, the
 mean of the top-5's / no-op, and rho, per cost; writes the same per goal as JSON with --out.
 """
@@ -26,6 +31,8 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import torch.nn.functional as F
+from torch import nn
 from scipy.stats import spearmanr
 from tqdm import tqdm
 
@@ -59,6 +66,42 @@ def views(sim: PlasticineSim, particles: np.ndarray, size: int) -> tuple[np.ndar
     return rgb, downsample(sim.renderer.smooth.to_numpy(), size)
 
 
+class FittedMetric(nn.Module):
+    """Patch latents (M, N, D) -> embeddings (M, E'): 2 x 2 windows averaged, then a per-window MLP."""
+
+    def __init__(self, dim: int, hidden: int = 128, out: int = 16):
+        super().__init__()
+        self.net = nn.Sequential(nn.LayerNorm(dim), nn.Linear(dim, hidden), nn.GELU(), nn.Linear(hidden, out))
+
+    def forward(self, z: torch.Tensor) -> torch.Tensor:
+        side = int(round(z.shape[-2] ** 0.5))
+        grid = z.float().reshape(-1, side, side, z.shape[-1]).permute(0, 3, 1, 2)
+        return self.net(F.avg_pool2d(grid, 2, ceil_mode=True).flatten(2).transpose(1, 2)).flatten(1)
+
+
+def fit_metric(z: torch.Tensor, states: np.ndarray, steps: int, pairs: int = 200_000, points: int = 512,
+               seed: int = 0) -> FittedMetric:
+    """A FittedMetric whose embedding distance regresses the states' Chamfer distance (mean-L2)."""
+    g = torch.Generator().manual_seed(seed)
+    keep = torch.randperm(states.shape[1], generator=g)[:points]
+    sub = torch.as_tensor(states[:, keep.numpy()], dtype=torch.float32)
+    i, j = torch.randint(len(sub), (2, pairs), generator=g)
+    cd = torch.cat([(lambda d: d.min(2).values.mean(1) + d.min(1).values.mean(1))(torch.cdist(sub[i[k:k + 1000]],
+                    sub[j[k:k + 1000]])) for k in tqdm(range(0, pairs, 1000), desc="pair distances", unit="k")])
+    scale = cd.mean()
+    metric = FittedMetric(z.shape[-1])
+    opt = torch.optim.AdamW(metric.parameters(), 1e-3, weight_decay=1e-4)
+    for _ in tqdm(range(steps), desc="fit metric", unit="step"):
+        q = torch.randint(pairs, (4096,), generator=g)
+        e = metric(z)  # every state once per step: the MLP runs per state, not per pair
+        pred = ((e[i[q]] - e[j[q]]).pow(2).mean(-1) + 1e-8).sqrt()
+        loss = (pred - cd[q] / scale).pow(2).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    return metric.eval()
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("dataset", type=Path, help="a deform-export dataset with particles/")
@@ -69,6 +112,8 @@ def main() -> None:
                     help="pyramid levels of each latent cost (policy.cem_cost_levels); levels that do not fit "
                          "a checkpoint's patch grid are left out")
     ap.add_argument("--checkpoint", action="append", default=[], help="a world model whose latent cost to rank by")
+    ap.add_argument("--fit_metric", type=int, default=0, metavar="STEPS",
+                    help="also rank by a metric fitted to the Chamfer distances of the states' pairs (see above)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", type=Path)
     a = ap.parse_args()
@@ -85,7 +130,9 @@ def main() -> None:
     for path in a.checkpoint:
         p = DeformWMPolicy.from_pretrained(str(resolve_checkpoint(path))).eval()
         z = torch.cat([p.encode(np.stack([c[0] for c in cand[k:k + 64]])) for k in range(0, len(cand), 64)])
-        policies[Path(path).name] = (p, z)
+        z = z.float().detach()
+        metric = fit_metric(z, states, a.fit_metric) if a.fit_metric else None
+        policies[Path(path).name] = (p, z, metric)
     results = {"dataset": str(a.dataset), "states": len(states), "suites": {}}
     for folder in a.goals:
         gs = first if folder == a.goals[0] else GoalSet.load(folder)
@@ -99,8 +146,11 @@ def main() -> None:
                      "rgb_mse": ((rgb - g_rgb.astype(np.float32) / 255) ** 2).mean(axis=(1, 2, 3)),
                      "height_mse": ((height - g_height) ** 2).mean(axis=(1, 2)),
                      "silhouette": ((height > 0) != (g_height > 0)).mean(axis=(1, 2))}
-            for name, (p, z) in policies.items():
+            for name, (p, z, metric) in policies.items():
                 z_goal = p.encode(g_rgb[None])
+                if metric is not None:
+                    with torch.no_grad():
+                        costs[f"{name} fitted metric"] = (metric(z) - metric(z_goal)).pow(2).mean(-1).numpy()
                 for space in ("latent", "decoded") if p.patch_decoder is not None else ("latent",):
                     for k in a.pools:
                         for n in (n for n in a.levels if k * 2 ** (n - 1) <= p.config.patches_per_side):
