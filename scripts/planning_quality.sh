@@ -30,7 +30,7 @@
 # classic CEM (--policy.cem_keep_elites=0, the default before 2026-12-20) so that every row plans as measured; the prior rows turn the
 # prior on at evaluation, the keep4 row elite reuse (--plan.keep_elites=4: the 4 elites of an iteration
 # compete again in the next, session 21), its keep4i10/40/80 rows at other search budgets and keep2 with 2
-# elites kept (session 22).
+# elites kept (session 22); d4px196st1500keep4 elite reuse on the 1,500-step models (session 29).
 # ~4 h of one core per configuration on this 2-core CPU. Results: $OUT/quality.md
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -135,6 +135,8 @@ for it in 10 40 80; do  # elite reuse's search budget: against d4px196p50keep4_p
   evaluate d4px196 d4px196p50keep4i${it}_prior $P50 --plan.keep_elites=4 --plan.iterations=$it --plan.label=prior50keep4i$it
 done
 evaluate d4px196 d4px196p50keep2_prior $P50 --plan.keep_elites=2 --plan.label=prior50keep2  # against d4px196p50keep4_prior
+evaluate d4px196st1500 d4px196st1500keep4_prior $P50 --plan.keep_elites=4 \
+  --plan.label=prior50keep4  # against d4px196st1500_prior (classic) and d4px196p50keep4_prior (750 steps); session 29
 evaluate d4ms d4ms_prior $P50 --plan.label=ms_prior50  # against d4px196p50_prior
 evaluate d4w384 d4w384_prior $P50 --plan.label=prior50  # against d4px196p50_prior (the same 750 steps)
 evaluate d4w384st1500 d4w384st1500_prior $P50 --plan.label=prior50  # against d4w384_prior and d4px196st1500_prior
@@ -149,6 +151,10 @@ done
 $BIN/python benchmarks/latent_cost_alignment.py "$OUT/data60" "$OUT/eval_baselines/in_horizon/goals" \
   "$OUT/eval_baselines/ood/goals" --checkpoint "$OUT/train/px196_s0" --checkpoint "$OUT/train/base_s0" \
   --out "$OUT/cost_alignment.json" | tee "$OUT/cost_alignment.md"
+# the same ranking by a metric fitted to the Chamfer distances of the copies' 1,600 states (session 29)
+$BIN/python benchmarks/latent_cost_alignment.py "$OUT/data60_d4" "$OUT/eval_baselines/in_horizon/goals" \
+  "$OUT/eval_baselines/ood/goals" --checkpoint "$OUT/train/d4px196_s0" --fit_metric 1500 \
+  --out "$OUT/cost_alignment_fitted.json" | tee "$OUT/cost_alignment_fitted.md"
 for data in data210 data500; do  # the retrieval bound: the data's closest recorded shape by the true Chamfer distance
   $BIN/python benchmarks/latent_cost_alignment.py "$OUT/$data" "$OUT/eval_baselines/in_horizon/goals" \
     "$OUT/eval_baselines/ood/goals" --out "$OUT/retrieval_$data.json" | tee "$OUT/retrieval_$data.md"
@@ -182,5 +188,5 @@ for suite in in_horizon ood; do
     --threads 2 | tee "$OUT/precision_$suite.md"
 done
 $BIN/python -m eval.quality "$OUT"/eval_baselines/*/results.json \
-  "$OUT"/eval_{base,ms,ctl,dagger,last,px196,d210,base_c64x30,px196_c64x30,base_mean,px196_mpc,px196_c16x5,px196_prior,px196_prior_mpc,base_prior,base_dec,px196_dec,px196_prior_c64x30,e30_prior,px196e30_prior,px196_prior_joint,px196e30_prior_joint,d210_prior,d210px196_prior,d500px196_prior,d500px196_joint,d500px196e10_prior,d500px196_prior_c64x30,d4px196_prior,d4px196p50_prior,d4px196st1500_prior,d4px196st3000_prior,d4ms_prior,d4w384_prior,d4w384st1500_prior,d4px196p50_mpc,d4px196p50keep4_prior,d4px196p50keep4i{10,40,80}_prior,d4px196p50keep2_prior,d210px196_retrieval,d500px196_retrieval,g6px196_prior,g6px196_h6}/*/results.json \
+  "$OUT"/eval_{base,ms,ctl,dagger,last,px196,d210,base_c64x30,px196_c64x30,base_mean,px196_mpc,px196_c16x5,px196_prior,px196_prior_mpc,base_prior,base_dec,px196_dec,px196_prior_c64x30,e30_prior,px196e30_prior,px196_prior_joint,px196e30_prior_joint,d210_prior,d210px196_prior,d500px196_prior,d500px196_joint,d500px196e10_prior,d500px196_prior_c64x30,d4px196_prior,d4px196p50_prior,d4px196st1500_prior,d4px196st3000_prior,d4ms_prior,d4w384_prior,d4w384st1500_prior,d4px196p50_mpc,d4px196p50keep4_prior,d4px196p50keep4i{10,40,80}_prior,d4px196p50keep2_prior,d4px196st1500keep4_prior,d210px196_retrieval,d500px196_retrieval,g6px196_prior,g6px196_h6}/*/results.json \
   "$OUT/oracle_16x5.json" | tee "$OUT/quality.md"
