@@ -86,8 +86,13 @@ def fit_metric(z: torch.Tensor, states: np.ndarray, steps: int, pairs: int = 200
     keep = torch.randperm(states.shape[1], generator=g)[:points]
     sub = torch.as_tensor(states[:, keep.numpy()], dtype=torch.float32)
     i, j = torch.randint(len(sub), (2, pairs), generator=g)
-    cd = torch.cat([(lambda d: d.min(2).values.mean(1) + d.min(1).values.mean(1))(torch.cdist(sub[i[k:k + 1000]],
-                    sub[j[k:k + 1000]])) for k in tqdm(range(0, pairs, 1000), desc="pair distances", unit="k")])
+
+    def chamfer_l2(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:  # batched eval.metrics.chamfer_both, float32
+        d = torch.cdist(a, b)
+        return d.min(2).values.mean(1) + d.min(1).values.mean(1)
+
+    cd = torch.cat([chamfer_l2(sub[i[k:k + 1000]], sub[j[k:k + 1000]])
+                    for k in tqdm(range(0, pairs, 1000), desc="pair distances", unit="k")])
     scale = cd.mean()
     metric = FittedMetric(z.shape[-1])
     opt = torch.optim.AdamW(metric.parameters(), 1e-3, weight_decay=1e-4)
@@ -132,7 +137,9 @@ def main() -> None:
         z = torch.cat([p.encode(np.stack([c[0] for c in cand[k:k + 64]])) for k in range(0, len(cand), 64)])
         z = z.float().detach()
         metric = fit_metric(z, states, a.fit_metric) if a.fit_metric else None
-        policies[Path(path).name] = (p, z, metric)
+        with torch.no_grad():  # the states' embeddings once, not once per goal
+            embedded = metric(z) if metric is not None else None
+        policies[Path(path).name] = (p, z, metric, embedded)
     results = {"dataset": str(a.dataset), "states": len(states), "suites": {}}
     for folder in a.goals:
         gs = first if folder == a.goals[0] else GoalSet.load(folder)
@@ -146,11 +153,11 @@ def main() -> None:
                      "rgb_mse": ((rgb - g_rgb.astype(np.float32) / 255) ** 2).mean(axis=(1, 2, 3)),
                      "height_mse": ((height - g_height) ** 2).mean(axis=(1, 2)),
                      "silhouette": ((height > 0) != (g_height > 0)).mean(axis=(1, 2))}
-            for name, (p, z, metric) in policies.items():
+            for name, (p, z, metric, embedded) in policies.items():
                 z_goal = p.encode(g_rgb[None])
                 if metric is not None:
                     with torch.no_grad():
-                        costs[f"{name} fitted metric"] = (metric(z) - metric(z_goal)).pow(2).mean(-1).numpy()
+                        costs[f"{name} fitted metric"] = (embedded - metric(z_goal)).pow(2).mean(-1).numpy()
                 for space in ("latent", "decoded") if p.patch_decoder is not None else ("latent",):
                     for k in a.pools:
                         for n in (n for n in a.levels if k * 2 ** (n - 1) <= p.config.patches_per_side):
