@@ -183,6 +183,15 @@ $BIN/python benchmarks/oracle_bound.py "$G/in_horizon/goals" --num 5 --iteration
   --keep_elites 0 --out "$OUT/oracle_image.json"  # perfect dynamics, the pixel MSE of the true images
 $BIN/python benchmarks/oracle_bound.py "$G/in_horizon/goals" --num 5 --iterations 5 --threads 2 --height_cost \
   --keep_elites 0 --out "$OUT/oracle_height.json"  # perfect dynamics, the MSE of the true height maps (a depth camera)
+# The oracle with elite reuse (its default since 2026-12-20, as the planner's; session 30): from the centre at
+# 16 x 5 on the first 5 + 3 goals, and with the data prior at 16 x 20 on in-horizon goals 0-2 and ood goals
+# 0-1 (~32 min per goal on 1 thread); the classic figures are the keep_elites 0 rows above (16 x 20 traces).
+$BIN/python benchmarks/oracle_bound.py "$G/in_horizon/goals" "$G/ood/goals" --num 5 --iterations 5 --threads 1 \
+  --out "$OUT/oracle_16x5_keepall.json"
+$BIN/python benchmarks/oracle_bound.py "$G/in_horizon/goals" --num 3 --iterations 20 --threads 1 --prior "$OUT/data60" \
+  --out "$OUT/oracle_16x20prior_keepall_ih.json"
+$BIN/python benchmarks/oracle_bound.py "$G/ood/goals" --num 2 --iterations 20 --threads 1 --prior "$OUT/data60" \
+  --out "$OUT/oracle_16x20prior_keepall_ood.json"
 for suite in in_horizon ood; do
   $BIN/python benchmarks/precision_curve.py "$G/$suite/goals" --num 15 --draws 2 --levels 0.025 0.05 0.1 0.15 0.3 \
     --threads 2 | tee "$OUT/precision_$suite.md"
@@ -190,3 +199,5 @@ done
 $BIN/python -m eval.quality "$OUT"/eval_baselines/*/results.json \
   "$OUT"/eval_{base,ms,ctl,dagger,last,px196,d210,base_c64x30,px196_c64x30,base_mean,px196_mpc,px196_c16x5,px196_prior,px196_prior_mpc,base_prior,base_dec,px196_dec,px196_prior_c64x30,e30_prior,px196e30_prior,px196_prior_joint,px196e30_prior_joint,d210_prior,d210px196_prior,d500px196_prior,d500px196_joint,d500px196e10_prior,d500px196_prior_c64x30,d4px196_prior,d4px196p50_prior,d4px196st1500_prior,d4px196st3000_prior,d4ms_prior,d4w384_prior,d4w384st1500_prior,d4px196p50_mpc,d4px196p50keep4_prior,d4px196p50keep4i{10,40,80}_prior,d4px196p50keep2_prior,d4px196st1500keep4_prior,d210px196_retrieval,d500px196_retrieval,g6px196_prior,g6px196_h6}/*/results.json \
   "$OUT/oracle_16x5.json" | tee "$OUT/quality.md"
+$BIN/python -m eval.quality "$OUT"/eval_baselines/*/results.json "$OUT"/eval_{d4px196p50keep4,d4px196st1500keep4}_prior/*/results.json \
+  "$OUT"/oracle_16x5_keepall.json "$OUT"/oracle_16x20prior_keepall_{ih,ood}.json --per_goal | tee "$OUT/quality_oracle_keepall.md"
