@@ -184,7 +184,7 @@ $BIN/python benchmarks/oracle_bound.py "$G/in_horizon/goals" --num 5 --iteration
 $BIN/python benchmarks/oracle_bound.py "$G/in_horizon/goals" --num 5 --iterations 5 --threads 2 --height_cost \
   --keep_elites 0 --out "$OUT/oracle_height.json"  # perfect dynamics, the MSE of the true height maps (a depth camera)
 # The oracle with elite reuse (its default since 2026-12-20, as the planner's; session 30): from the centre at
-# 16 x 5 on the first 5 + 3 goals, and with the data prior at 16 x 20 on in-horizon goals 0-2 and ood goals
+# 16 x 5 on the first 5 + 5 goals, and with the data prior at 16 x 20 on in-horizon goals 0-2 and ood goals
 # 0-1 (~32 min per goal on 1 thread); the classic figures are the keep_elites 0 rows above (16 x 20 traces).
 $BIN/python benchmarks/oracle_bound.py "$G/in_horizon/goals" "$G/ood/goals" --num 5 --iterations 5 --threads 1 \
   --out "$OUT/oracle_16x5_keepall.json"
