@@ -184,13 +184,15 @@ $BIN/python benchmarks/oracle_bound.py "$G/in_horizon/goals" --num 5 --iteration
 $BIN/python benchmarks/oracle_bound.py "$G/in_horizon/goals" --num 5 --iterations 5 --threads 2 --height_cost \
   --keep_elites 0 --out "$OUT/oracle_height.json"  # perfect dynamics, the MSE of the true height maps (a depth camera)
 # The oracle with elite reuse (its default since 2026-12-20, as the planner's; session 30): from the centre at
-# 16 x 5 on the first 5 + 5 goals, and with the data prior at 16 x 20 on in-horizon goals 0-2 and ood goals
-# 0-1 (~32 min per goal on 1 thread); the classic figures are the keep_elites 0 rows above (16 x 20 traces).
+# 16 x 5 on the first 5 + 5 goals, and with the data prior at 16 x 20 on the first 5 + 5 goals too (~32 min per
+# goal on 1 thread; measured in two parts, goals 0-2 / 0-1 in session 30 and the rest with `--start` in session
+# 31: every goal's search starts from the same seed, so the parts equal one run); the classic figures are the
+# keep_elites 0 rows above.
 $BIN/python benchmarks/oracle_bound.py "$G/in_horizon/goals" "$G/ood/goals" --num 5 --iterations 5 --threads 1 \
   --out "$OUT/oracle_16x5_keepall.json"
-$BIN/python benchmarks/oracle_bound.py "$G/in_horizon/goals" --num 3 --iterations 20 --threads 1 --prior "$OUT/data60" \
+$BIN/python benchmarks/oracle_bound.py "$G/in_horizon/goals" --num 5 --iterations 20 --threads 1 --prior "$OUT/data60" \
   --out "$OUT/oracle_16x20prior_keepall_ih.json"
-$BIN/python benchmarks/oracle_bound.py "$G/ood/goals" --num 2 --iterations 20 --threads 1 --prior "$OUT/data60" \
+$BIN/python benchmarks/oracle_bound.py "$G/ood/goals" --num 5 --iterations 20 --threads 1 --prior "$OUT/data60" \
   --out "$OUT/oracle_16x20prior_keepall_ood.json"
 for suite in in_horizon ood; do
   $BIN/python benchmarks/precision_curve.py "$G/$suite/goals" --num 15 --draws 2 --levels 0.025 0.05 0.1 0.15 0.3 \
