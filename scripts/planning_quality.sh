@@ -194,10 +194,9 @@ $BIN/python benchmarks/oracle_bound.py "$G/in_horizon/goals" --num 5 --iteration
   --out "$OUT/oracle_16x20prior_keepall_ih.json"
 $BIN/python benchmarks/oracle_bound.py "$G/ood/goals" --num 5 --iterations 20 --threads 1 --prior "$OUT/data60" \
   --out "$OUT/oracle_16x20prior_keepall_ood.json"
-for g in 3 4; do  # the same search run on to 26 iterations (session 31): its first 20 equal the runs above
-  $BIN/python benchmarks/oracle_bound.py "$G/in_horizon/goals" --start $g --num 1 --iterations 26 --threads 1 \
-    --prior "$OUT/data60" --out "$OUT/oracle_16x26prior_keepall_ih$g.json"
-done
+# the same search run on to 26 iterations on in-horizon 3-4 (session 31): its first 20 equal the runs above
+$BIN/python benchmarks/oracle_bound.py "$G/in_horizon/goals" --start 3 --num 2 --iterations 26 --threads 1 \
+  --prior "$OUT/data60" --out "$OUT/oracle_16x26prior_keepall_ih34.json"
 for suite in in_horizon ood; do
   $BIN/python benchmarks/precision_curve.py "$G/$suite/goals" --num 15 --draws 2 --levels 0.025 0.05 0.1 0.15 0.3 \
     --threads 2 | tee "$OUT/precision_$suite.md"
