@@ -21,6 +21,9 @@
 #   d4ms    d4px196 with --policy.multistep_weight=1 (the 3-grip open-loop loss), 750 steps, the 50 unmoved proposals
 #   d4w384  d4px196 with the dynamics twice as wide (width 384, 6 heads, MLP 1536: the paper's width, depth 3),
 #           750 steps; d4w384st1500 the same, 1500 steps; both with the 50 unmoved proposals
+#   d500d4px196st1500 px196 on d500's 490 train episodes + their 7 moved copies each (3,920 train episodes, still
+#           1470 simulated grips = 75.4 min), 1500 steps; 4 elites kept with the 50 unmoved proposals, and classic
+#           CEM with its own 490 (session 32)
 #   and, with base's and px196's checkpoints, CEM 64 x 30 (--plan.label=c64x30) and the elite mean
 #   executed instead of the best sample (--plan.pick=mean, label mean); px196 with MPC and at 16 x 5;
 #   the data prior (--plan.prior=true) and the cost through the patch decoder (--plan.cost_space=decoded);
@@ -57,6 +60,7 @@ mkdir -p "$OUT"
 [ -f "$OUT/data500/meta/info.json" ] || $BIN/python -c "from eval.collect import append_episodes; \
   append_episodes('$OUT/data210', '$OUT/extra290', '$OUT/data500', {'offline': 'random episodes, seeds 235-524'})"
 [ -f "$OUT/data60_d4/meta/info.json" ] || $BIN/deform-augment --root="$OUT/data60" --output_root="$OUT/data60_d4"
+[ -f "$OUT/data500_d4/meta/info.json" ] || $BIN/deform-augment --root="$OUT/data500" --output_root="$OUT/data500_d4"
 [ -f "$OUT/data85/meta/info.json" ] || $BIN/python -c "from eval.collect import append_episodes; \
   append_episodes('$OUT/data60', '$OUT/extra25', '$OUT/data85', {'offline': 'random episodes, seeds 60-84'})"
 
@@ -94,6 +98,7 @@ for s in 0 1 2; do
   train d4ms $s "$OUT/data60_d4" --policy.encoder_input_size=196 --epochs=3.75 --policy.multistep_weight=1.0
   train d4w384 $s "$OUT/data60_d4" --policy.encoder_input_size=196 --epochs=3.75 $WIDE
   train d4w384st1500 $s "$OUT/data60_d4" --policy.encoder_input_size=196 --epochs=7.5 --save_freq=500 $WIDE
+  train d500d4px196st1500 $s "$OUT/data500_d4" --policy.encoder_input_size=196 --epochs=0.765306 --save_freq=500  # 1500 steps
   [ -f "$OUT/data_r1_s$s/meta/info.json" ] || $BIN/deform-collect --policy.path="$OUT/train/base_s$s" \
     --dataset.root="$OUT/data60" --output_root="$OUT/data_r1_s$s" --goals.num=25
   train dagger $s "$OUT/data_r1_s$s"
@@ -137,6 +142,10 @@ done
 evaluate d4px196 d4px196p50keep2_prior $P50 --plan.keep_elites=2 --plan.label=prior50keep2  # against d4px196p50keep4_prior
 evaluate d4px196st1500 d4px196st1500keep4_prior $P50 --plan.keep_elites=4 \
   --plan.label=prior50keep4  # against d4px196st1500_prior (classic) and d4px196p50keep4_prior (750 steps); session 29
+evaluate d500d4px196st1500 d500d4px196st1500keep4_prior $P50 --plan.keep_elites=4 \
+  --plan.label=prior50keep4  # against d4px196st1500keep4_prior: 490 simulated episodes instead of 50; session 32
+evaluate d500d4px196st1500 d500d4px196st1500_prior --plan.prior=true --plan.keep_elites=0 \
+  --plan.label=prior  # its own 490 windows proposed, classic CEM (as d500px196_prior); session 32
 evaluate d4ms d4ms_prior $P50 --plan.label=ms_prior50  # against d4px196p50_prior
 evaluate d4w384 d4w384_prior $P50 --plan.label=prior50  # against d4px196p50_prior (the same 750 steps)
 evaluate d4w384st1500 d4w384st1500_prior $P50 --plan.label=prior50  # against d4w384_prior and d4px196st1500_prior
@@ -206,3 +215,6 @@ $BIN/python -m eval.quality "$OUT"/eval_baselines/*/results.json \
   "$OUT/oracle_16x5.json" | tee "$OUT/quality.md"
 $BIN/python -m eval.quality "$OUT"/eval_baselines/*/results.json "$OUT"/eval_{d4px196p50keep4,d4px196st1500keep4}_prior/*/results.json \
   "$OUT"/oracle_16x5_keepall.json "$OUT"/oracle_16x20prior_keepall_{ih,ood}.json --per_goal | tee "$OUT/quality_oracle_keepall.md"
+$BIN/python -m eval.quality "$OUT"/eval_baselines/*/results.json \
+  "$OUT"/eval_{d4px196st1500keep4,d500d4px196st1500keep4,d500d4px196st1500}_prior/*/results.json \
+  "$OUT"/oracle_16x20prior_keepall_{ih,ood}.json | tee "$OUT/quality_d500d4.md"  # session 32
