@@ -23,7 +23,7 @@
 #           750 steps; d4w384st1500 the same, 1500 steps; both with the 50 unmoved proposals
 #   d500d4px196st1500 px196 on d500's 490 train episodes + their 7 moved copies each (3,920 train episodes, still
 #           1470 simulated grips = 75.4 min), 1500 steps; 4 elites kept with the 50 unmoved proposals, and classic
-#           CEM with its own 490 (session 32)
+#           CEM and 4 kept with its own 490 (session 32)
 #   and, with base's and px196's checkpoints, CEM 64 x 30 (--plan.label=c64x30) and the elite mean
 #   executed instead of the best sample (--plan.pick=mean, label mean); px196 with MPC and at 16 x 5;
 #   the data prior (--plan.prior=true) and the cost through the patch decoder (--plan.cost_space=decoded);
@@ -146,6 +146,8 @@ evaluate d500d4px196st1500 d500d4px196st1500keep4_prior $P50 --plan.keep_elites=
   --plan.label=prior50keep4  # against d4px196st1500keep4_prior: 490 simulated episodes instead of 50; session 32
 evaluate d500d4px196st1500 d500d4px196st1500_prior --plan.prior=true --plan.keep_elites=0 \
   --plan.label=prior  # its own 490 windows proposed, classic CEM (as d500px196_prior); session 32
+evaluate d500d4px196st1500 d500d4px196st1500keep4own_prior --plan.prior=true --plan.keep_elites=4 \
+  --plan.label=priorkeep4  # the same, 4 elites kept; session 32
 evaluate d4ms d4ms_prior $P50 --plan.label=ms_prior50  # against d4px196p50_prior
 evaluate d4w384 d4w384_prior $P50 --plan.label=prior50  # against d4px196p50_prior (the same 750 steps)
 evaluate d4w384st1500 d4w384st1500_prior $P50 --plan.label=prior50  # against d4w384_prior and d4px196st1500_prior
@@ -216,5 +218,5 @@ $BIN/python -m eval.quality "$OUT"/eval_baselines/*/results.json \
 $BIN/python -m eval.quality "$OUT"/eval_baselines/*/results.json "$OUT"/eval_{d4px196p50keep4,d4px196st1500keep4}_prior/*/results.json \
   "$OUT"/oracle_16x5_keepall.json "$OUT"/oracle_16x20prior_keepall_{ih,ood}.json --per_goal | tee "$OUT/quality_oracle_keepall.md"
 $BIN/python -m eval.quality "$OUT"/eval_baselines/*/results.json \
-  "$OUT"/eval_{d4px196st1500keep4,d500d4px196st1500keep4,d500d4px196st1500}_prior/*/results.json \
+  "$OUT"/eval_{d4px196st1500keep4,d500d4px196st1500keep4,d500d4px196st1500,d500d4px196st1500keep4own}_prior/*/results.json \
   "$OUT"/oracle_16x20prior_keepall_{ih,ood}.json | tee "$OUT/quality_d500d4.md"  # session 32
