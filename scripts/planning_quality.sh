@@ -68,7 +68,9 @@ train() {  # train NAME SEED DATA [flags]
   local run="$OUT/train/$1_s$2"
   [ -e "$run/checkpoints/last/pretrained_model/model.safetensors" ] && return
   rm -rf "$run"
-  $BIN/deform-train --dataset.repo_id=local/$(basename "$3") --dataset.root="$3" --output_dir="$run" --epochs=10 \
+  local epochs=--epochs=10  # the default length, unless the row gives --steps
+  [[ " ${*:4} " == *" --steps="* ]] && epochs=
+  $BIN/deform-train --dataset.repo_id=local/$(basename "$3") --dataset.root="$3" --output_dir="$run" $epochs \
     --batch_size=8 --seed="$2" $MODEL "${@:4}"
 }
 evaluate() {  # evaluate NAME [TAG FLAGS...]: the 3 seeds on both suites, on the baselines' goals
@@ -98,7 +100,7 @@ for s in 0 1 2; do
   train d4ms $s "$OUT/data60_d4" --policy.encoder_input_size=196 --epochs=3.75 --policy.multistep_weight=1.0
   train d4w384 $s "$OUT/data60_d4" --policy.encoder_input_size=196 --epochs=3.75 $WIDE
   train d4w384st1500 $s "$OUT/data60_d4" --policy.encoder_input_size=196 --epochs=7.5 --save_freq=500 $WIDE
-  train d500d4px196st1500 $s "$OUT/data500_d4" --policy.encoder_input_size=196 --epochs=0.765306 --save_freq=500  # 1500 steps
+  train d500d4px196st1500 $s "$OUT/data500_d4" --policy.encoder_input_size=196 --steps=1500 --save_freq=500
   [ -f "$OUT/data_r1_s$s/meta/info.json" ] || $BIN/deform-collect --policy.path="$OUT/train/base_s$s" \
     --dataset.root="$OUT/data60" --output_root="$OUT/data_r1_s$s" --goals.num=25
   train dagger $s "$OUT/data_r1_s$s"
