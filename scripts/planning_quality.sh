@@ -23,7 +23,9 @@
 #           750 steps; d4w384st1500 the same, 1500 steps; both with the 50 unmoved proposals
 #   d500d4px196st1500 px196 on d500's 490 train episodes + their 7 moved copies each (3,920 train episodes, still
 #           1470 simulated grips = 75.4 min), 1500 steps; 4 elites kept with the 50 unmoved proposals, and classic
-#           CEM and 4 kept with its own 490 (session 32)
+#           CEM and 4 kept with its own 490 (session 32); d500d4px196st2450 the same trained 2450 steps (1.25
+#           epochs, as d500px196e10's 2450 without copies), 4 kept with the 50 unmoved proposals and classic CEM
+#           with its own 490 (session 33)
 #   and, with base's and px196's checkpoints, CEM 64 x 30 (--plan.label=c64x30) and the elite mean
 #   executed instead of the best sample (--plan.pick=mean, label mean); px196 with MPC and at 16 x 5;
 #   the data prior (--plan.prior=true) and the cost through the patch decoder (--plan.cost_space=decoded);
@@ -101,6 +103,7 @@ for s in 0 1 2; do
   train d4w384 $s "$OUT/data60_d4" --policy.encoder_input_size=196 --epochs=3.75 $WIDE
   train d4w384st1500 $s "$OUT/data60_d4" --policy.encoder_input_size=196 --epochs=7.5 --save_freq=500 $WIDE
   train d500d4px196st1500 $s "$OUT/data500_d4" --policy.encoder_input_size=196 --steps=1500 --save_freq=500
+  train d500d4px196st2450 $s "$OUT/data500_d4" --policy.encoder_input_size=196 --steps=2450 --save_freq=500
   [ -f "$OUT/data_r1_s$s/meta/info.json" ] || $BIN/deform-collect --policy.path="$OUT/train/base_s$s" \
     --dataset.root="$OUT/data60" --output_root="$OUT/data_r1_s$s" --goals.num=25
   train dagger $s "$OUT/data_r1_s$s"
@@ -150,6 +153,10 @@ evaluate d500d4px196st1500 d500d4px196st1500_prior --plan.prior=true --plan.keep
   --plan.label=prior  # its own 490 windows proposed, classic CEM (as d500px196_prior); session 32
 evaluate d500d4px196st1500 d500d4px196st1500keep4own_prior --plan.prior=true --plan.keep_elites=4 \
   --plan.label=priorkeep4  # the same, 4 elites kept; session 32
+evaluate d500d4px196st2450 d500d4px196st2450keep4_prior $P50 --plan.keep_elites=4 \
+  --plan.label=prior50keep4  # against d500d4px196st1500keep4_prior: 2450 steps instead of 1500; session 33
+evaluate d500d4px196st2450 d500d4px196st2450_prior --plan.prior=true --plan.keep_elites=0 \
+  --plan.label=prior  # its own 490 windows, classic; against d500d4px196st1500_prior; session 33
 evaluate d4ms d4ms_prior $P50 --plan.label=ms_prior50  # against d4px196p50_prior
 evaluate d4w384 d4w384_prior $P50 --plan.label=prior50  # against d4px196p50_prior (the same 750 steps)
 evaluate d4w384st1500 d4w384st1500_prior $P50 --plan.label=prior50  # against d4w384_prior and d4px196st1500_prior
@@ -221,4 +228,5 @@ $BIN/python -m eval.quality "$OUT"/eval_baselines/*/results.json "$OUT"/eval_{d4
   "$OUT"/oracle_16x5_keepall.json "$OUT"/oracle_16x20prior_keepall_{ih,ood}.json --per_goal | tee "$OUT/quality_oracle_keepall.md"
 $BIN/python -m eval.quality "$OUT"/eval_baselines/*/results.json \
   "$OUT"/eval_{d4px196st1500keep4,d500d4px196st1500keep4,d500d4px196st1500,d500d4px196st1500keep4own}_prior/*/results.json \
-  "$OUT"/oracle_16x20prior_keepall_{ih,ood}.json | tee "$OUT/quality_d500d4.md"  # session 32
+  "$OUT"/eval_d500d4px196st2450{keep4,}_prior/*/results.json \
+  "$OUT"/oracle_16x20prior_keepall_{ih,ood}.json | tee "$OUT/quality_d500d4.md"  # sessions 32-33
