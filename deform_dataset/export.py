@@ -177,6 +177,16 @@ def simulate_all(cfg: ExportConfig, cache: Path) -> dict[str, float]:
 
 
 # ---- writing ------------------------------------------------------------------------------------
+def check_no_dropped_frames(ds, root: Path, episode: int) -> None:
+    """A video with fewer frames than the parquet rows would decode the wrong images for every later
+    timestamp; LeRobot only logs such drops, so the export fails instead (nothing is installed)."""
+    dropped = {k: n for k, n in ds.writer._streaming_encoder._dropped_frames.items() if n}
+    if dropped:
+        raise RuntimeError(f"{root}: episode {episode}: LeRobot's video encoder dropped frames {dropped} "
+                           "(its queue was full); the export was stopped so no dataset with missing video frames "
+                           "is installed. Run the same command again (simulated episodes are kept)")
+
+
 def write_datasets(cfg: ExportConfig, cache: Path, grip_root: Path, frames_root: Path | None) -> dict:
     from lerobot.configs.video import RGBEncoderConfig
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -186,15 +196,18 @@ def write_datasets(cfg: ExportConfig, cache: Path, grip_root: Path, frames_root:
     from deform_dataset.episodes import ACTION_NAMES, STATE_NAMES, Episode
 
     encoder = RGBEncoderConfig(vcodec=cfg.vcodec)
+    # LeRobot's streaming encoder drops a frame when its queue (30 by default) stays full for 0.1 s,
+    # as on a loaded machine; room for a whole episode makes add_frame never wait that long.
+    queue = cfg.grips * cfg.grip.steps + 2
     grip_ds = LeRobotDataset.create(cfg.repo_id, fps=cfg.episode.grip_fps, features=features(cfg, ACTION_NAMES),
                                     root=grip_root, robot_type="two_finger_gripper", rgb_encoder=encoder,
-                                    streaming_encoding=True)
+                                    streaming_encoding=True, encoder_queue_maxsize=queue)
     frames_ds = None
     if frames_root is not None:
         frames_ds = LeRobotDataset.create(cfg.repo_id + "_frames", fps=cfg.episode.fps,
                                           features=features(cfg, STATE_NAMES), root=frames_root,
                                           robot_type="two_finger_gripper", rgb_encoder=encoder,
-                                          streaming_encoding=True)
+                                          streaming_encoding=True, encoder_queue_maxsize=queue)
     (grip_root / "particles").mkdir()
     n_frames, start, encode_s = 0, time.perf_counter(), 0.0
     for i in tqdm(range(cfg.episodes), desc="writing LeRobot datasets", unit="ep"):
@@ -206,10 +219,12 @@ def write_datasets(cfg: ExportConfig, cache: Path, grip_root: Path, frames_root:
         for img, state, action in zip(ep.grip_images, ep.grip_states, ep.grip_level_actions):
             grip_ds.add_frame({IMAGE_KEY: img, "observation.state": state, "action": action, "task": TASK})
         grip_ds.save_episode()
+        check_no_dropped_frames(grip_ds, grip_root, i)
         if frames_ds is not None:
             for img, state, action in zip(ep.frame_images, ep.frame_states, ep.frame_actions):
                 frames_ds.add_frame({IMAGE_KEY: img, "observation.state": state, "action": action, "task": TASK})
             frames_ds.save_episode()
+            check_no_dropped_frames(frames_ds, frames_root, i)
             n_frames += len(ep.frame_images)
         encode_s += time.perf_counter() - t
         np.savez(episode_file(grip_root / "particles", i), positions=ep.particles, actions=ep.grip_actions)

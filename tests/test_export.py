@@ -153,6 +153,41 @@ def test_interrupted_export_leaves_no_dataset_and_resumes(tmp_path, monkeypatch)
     assert not cfg.staging.exists()
 
 
+def test_a_dropped_video_frame_stops_the_export_and_installs_nothing(tmp_path, monkeypatch):
+    """LeRobot's streaming encoder drops a frame when its queue is full (a loaded machine) and only
+    logs it; the export must fail rather than install videos shorter than their parquet rows."""
+    import queue
+
+    from lerobot.datasets.video_utils import StreamingVideoEncoder
+
+    feed, calls = StreamingVideoEncoder.feed_frame, []
+
+    def feed_with_a_full_queue(self, video_key, image):
+        calls.append(video_key)
+        if len(calls) != 2:
+            return feed(self, video_key, image)
+        real_put = self._frame_queues[video_key].put
+
+        def full(*args, **kwargs):
+            raise queue.Full
+        self._frame_queues[video_key].put = full  # LeRobot's own drop path counts and logs it
+        try:
+            feed(self, video_key, image)
+        finally:
+            self._frame_queues[video_key].put = real_put
+
+    monkeypatch.setattr(StreamingVideoEncoder, "feed_frame", feed_with_a_full_queue)
+    cfg = tiny_export(tmp_path / "ds", frames=False)
+    cfg.episodes, cfg.val_episodes = 2, 0
+    with pytest.raises(RuntimeError, match=r"episode 0: LeRobot's video encoder dropped frames"):
+        export(cfg)
+    assert not cfg.root.exists()
+    assert len(list((cfg.staging / "episodes").glob("*.npz"))) == 2  # simulated work is kept
+    monkeypatch.undo()
+    summary = export(cfg)  # the same command again: the cached episodes, written whole this time
+    assert summary["episodes"] == 2 and (cfg.root / "meta" / "info.json").exists()
+
+
 def test_bad_inputs_are_refused_and_leave_nothing(tmp_path):
     blocker = tmp_path / "a_file"
     blocker.write_text("not a folder")
