@@ -61,6 +61,11 @@ class ExportConfig:
         return self.root.with_name(self.root.name + "_frames")
 
     @property
+    def frames_per_episode(self) -> int:
+        """Control-rate frames of one episode: the start, then one per control step."""
+        return self.grips * self.grip.steps + 1
+
+    @property
     def staging(self) -> Path:
         return self.root.with_name(f".{self.root.name}.staging")
 
@@ -198,7 +203,7 @@ def write_datasets(cfg: ExportConfig, cache: Path, grip_root: Path, frames_root:
     encoder = RGBEncoderConfig(vcodec=cfg.vcodec)
     # LeRobot's streaming encoder drops a frame when its queue (30 by default) stays full for 0.1 s,
     # as on a loaded machine; room for a whole episode makes add_frame never wait that long.
-    queue = cfg.grips * cfg.grip.steps + 2
+    queue = cfg.frames_per_episode + 1  # + LeRobot's end-of-episode sentinel
     grip_ds = LeRobotDataset.create(cfg.repo_id, fps=cfg.episode.grip_fps, features=features(cfg, ACTION_NAMES),
                                     root=grip_root, robot_type="two_finger_gripper", rgb_encoder=encoder,
                                     streaming_encoding=True, encoder_queue_maxsize=queue)
@@ -255,7 +260,7 @@ def write_card(cfg: ExportConfig, root: Path, counts: dict, command: str) -> Non
 def bytes_needed(cfg: ExportConfig, episodes_to_simulate: int) -> int:
     """About what the export still writes: the uncompressed episode cache (control-rate images
     dominate) plus the particle sidecar; the videos are small. 10% of slack."""
-    frames = cfg.grips * cfg.grip.steps + 1
+    frames = cfg.frames_per_episode
     image = cfg.render.out_size ** 2 * 3
     particles = (cfg.grips + 1) * cfg.sim.n_particles * 3 * 4
     cache = frames * (image + 5 * 4) + particles
