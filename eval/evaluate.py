@@ -102,6 +102,8 @@ class PlanArgs:
     disagreement_weight: float | None = None  # policy.cem_disagreement_weight override (ensembles)
     # policy.cem_uncertainty_weight override: the predicted variance in the cost (uncertainty_head checkpoints)
     uncertainty_weight: float | None = None
+    grad_steps: int | None = None  # policy.cem_grad_steps override: Adam steps on CEM's plan through the model
+    grad_lr: float | None = None  # policy.cem_grad_lr override
     pick: str | None = None  # policy.cem_pick override: "best" (lowest-cost sample) | "mean" (final elite mean)
     # policy.plan_bf16 override: "auto" (bf16 autocast where this device computes bf16 natively, else
     # fp32; policies/deform_wm/precision.py), "true" or "false"; None: the checkpoint's setting.
@@ -251,6 +253,11 @@ def check_numeric_flags(args: EvalConfig) -> None:
                         ("--plan.uncertainty_weight", p.uncertainty_weight)):
         if value is not None and value < 0:
             raise ValueError(f"{flag}={value}: expected >= 0")
+    if p.grad_steps is not None and p.grad_steps < 0 or p.grad_lr is not None and not p.grad_lr > 0:
+        raise ValueError(f"--plan.grad_steps={p.grad_steps} / --plan.grad_lr={p.grad_lr}: expected steps >= 0 and lr > 0")
+    if p.joint and p.grad_steps:
+        raise ValueError(f"--plan.joint=true with --plan.grad_steps={p.grad_steps}: the joint planner has no gradient "
+                         f"steps; drop one of the two")
     if p.joint and len(split_policy_paths(args)) < 2:
         raise ValueError(f"--plan.joint=true needs at least 2 --policy.path checkpoints, got "
                          f"{len(split_policy_paths(args))}")
@@ -304,6 +311,8 @@ def load_policy(ckpt: Path, args: EvalConfig):
         except ValueError as e:
             raise ValueError(f"--plan.uncertainty_weight with {ckpt}: {e}") from None
     c.cem_pick = c.cem_pick if p.pick is None else p.pick
+    c.cem_grad_steps = c.cem_grad_steps if p.grad_steps is None else p.grad_steps
+    c.cem_grad_lr = c.cem_grad_lr if p.grad_lr is None else p.grad_lr
     if p.bf16 is not None:
         c.plan_bf16 = BF16_CHOICES[str(p.bf16).lower()]
     if p.prior is not None:
@@ -481,6 +490,7 @@ def planner_settings(c, horizon: int, device) -> dict:
             "pick": c.cem_pick, "cost_pool": c.cem_cost_pool, "cost_levels": c.cem_cost_levels,
             "cost_space": c.cem_cost_space, "disagreement_weight": c.cem_disagreement_weight,
             "uncertainty_weight": c.cem_uncertainty_weight, "prior": len(prior),
+            **({"grad_steps": c.cem_grad_steps, "grad_lr": c.cem_grad_lr} if c.cem_grad_steps else {}),
             "prior_digest": hashlib.sha1(json.dumps(prior).encode()).hexdigest()[:12] if prior else None,
             "bf16": use_bf16(device, c.plan_bf16, "plan_bf16")}
 

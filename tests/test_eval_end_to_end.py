@@ -309,6 +309,17 @@ def test_joint_plan_is_one_method_over_all_checkpoints(artefacts, tmp_path):
     with pytest.raises(ValueError, match="--plan.joint=true needs at least 2"):
         main([f"--policy.path={ckpt}", f"--goals.path={goals}", f"--output_dir={base / 'joint1'}",
               "--plan.joint=true", "--baselines=false", "--update_cards=false"])
+    with pytest.raises(ValueError, match="--plan.joint=true with --plan.grad_steps=5: the joint planner has no"):
+        main([f"--policy.path={ckpt}", f"--policy.path={other}", f"--goals.path={goals}",
+              f"--output_dir={base / 'joint_gd'}", "--plan.joint=true", "--plan.grad_steps=5", "--update_cards=false"])
+    with pytest.raises(ValueError, match=r"--plan.grad_steps=None / --plan.grad_lr=0.0: expected steps >= 0 and lr > 0"):
+        main([f"--policy.path={ckpt}", f"--goals.path={goals}", f"--output_dir={base / 'gd_lr0'}",
+              "--plan.grad_lr=0", "--update_cards=false"])
+    assert not (base / "joint_gd").exists() and not (base / "gd_lr0").exists()
+    r = main([f"--policy.path={ckpt}", f"--goals.path={goals}", f"--output_dir={base / 'gd'}", "--baselines=false",
+              "--plan.grad_steps=3", "--plan.grad_lr=0.1", "--plan.label=gd3", "--update_cards=false"])
+    (m,) = r["methods"].values()
+    assert m["cem"]["grad_steps"] == 3 and m["cem"]["grad_lr"] == 0.1  # so eval.quality keeps the runs apart
 
 
 def test_prior_dataset_replaces_the_checkpoints_proposals(tmp_path, artefacts, tiny_grip_dataset):  # noqa: F811

@@ -385,6 +385,28 @@ def test_cost_space_errors_name_the_field(kw, expected):
         tiny_config(**kw)
 
 
+def test_gradient_steps_lower_the_plans_cost_and_report_the_cost_they_reach():
+    """cem_grad_steps refines CEM's plan down the rollout's gradient: the same CEM search, a plan in the
+    action box whose model cost is lower (never higher) than CEM's, and final_cost its actual cost."""
+    torch.manual_seed(0)
+    cem = DeformWMPolicy(tiny_config(seed=3, plan_bf16=False, cem_iterations=3)).eval()
+    for dyn in cem.members:  # the zero-initialised delta head would predict "no change" whatever the grips
+        torch.nn.init.normal_(dyn.head.weight, std=0.2)
+    refined = DeformWMPolicy(tiny_config(seed=3, plan_bf16=False, cem_iterations=3, cem_grad_steps=15,
+                                         cem_grad_lr=0.05)).eval()
+    refined.load_state_dict(cem.state_dict())
+    cur, goal = torch.rand(3, 3, 224, 224), torch.rand(3, 3, 224, 224)
+    (pa, ia), (pb, ib) = cem.plan(cur, goal), refined.plan(cur, goal)
+    np.testing.assert_allclose(ia["cem_costs"], ib["cem_costs"], rtol=1e-5)  # one search before the descent
+    assert (ib["final_cost"] <= ia["final_cost"] + 1e-7).all() and (ib["final_cost"] < 0.99 * ia["final_cost"]).any()
+    low, high = refined.action_low.numpy(), refined.action_high.numpy()
+    assert (pb >= low - 1e-6).all() and (pb <= high + 1e-6).all() and not np.allclose(pa, pb)
+    cost = refined.latent_cost(refined.rollout(cur, pb)[:, -1], refined.encode(goal)).numpy()
+    np.testing.assert_allclose(ib["final_cost"], cost, rtol=1e-4, atol=1e-7)
+    with pytest.raises(ValueError, match=r"policy.cem_grad_steps=-1, policy.cem_grad_lr=0.02: expected steps >= 0"):
+        tiny_config(cem_grad_steps=-1)
+
+
 def _untrained_pair(seed_b: int):
     """Two tiny policies whose dynamics predict change (the zero-initialised delta head would not)."""
     torch.manual_seed(0)

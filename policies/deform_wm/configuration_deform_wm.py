@@ -156,6 +156,11 @@ class DeformWMConfig(PreTrainedConfig):
     # latents that keeps only what shows in the pixels (benchmarks/latent_cost_alignment.py ranks
     # shapes by both; the policy README has the figures).
     cem_cost_space: str = "latent"
+    # Gradient steps on CEM's plan through the differentiable rollout (0: none; the cost of shooting
+    # methods refined by gradient, as in CEM-GD hybrids): Adam on the normalised grips, clipped to the
+    # box, the lowest-cost sequence seen kept, so the model's cost of the plan never rises.
+    cem_grad_steps: int = 0
+    cem_grad_lr: float = 0.02  # Adam's step in normalised action units (the box is [-1, 1])
     cem_disagreement_weight: float = 0.0  # ensemble_size > 1 only
     cem_uncertainty_weight: float = 0.0  # uncertainty_head only: weight of the predicted variance in the cost
     # CEM first scores the training episodes' own horizon-grip sequences (and the warm start) and
@@ -221,6 +226,9 @@ class DeformWMConfig(PreTrainedConfig):
             raise ValueError(
                 f"policy.cem_elites={self.cem_elites}: expected 1..cem_samples={self.cem_samples}"
             )
+        if self.cem_grad_steps < 0 or not self.cem_grad_lr > 0:
+            raise ValueError(f"policy.cem_grad_steps={self.cem_grad_steps}, policy.cem_grad_lr={self.cem_grad_lr}: "
+                             f"expected steps >= 0 and lr > 0")
         if self.cem_keep_elites is not None and not 0 <= self.cem_keep_elites <= self.cem_elites:
             raise ValueError(f"policy.cem_keep_elites={self.cem_keep_elites}: expected 0..cem_elites={self.cem_elites} "
                              "or null (all of them)")

@@ -522,8 +522,34 @@ class DeformWMPolicy(PreTrainedPolicy):
     def _plan_latent(self, z_hist: Tensor, a_hist: Tensor, z_goal: Tensor, horizon: int,
                      init_mean: Tensor | None) -> tuple[Tensor, dict]:
         """CEM for B problems at once; returns normalised plans (B, T, A) and info."""
-        res = self.run_cem(self.planning_cost(z_hist, a_hist, z_goal, horizon), z_hist.shape[0], horizon, init_mean)
-        return res.best_actions, {"cem_costs": res.iteration_costs, "final_cost": res.best_cost, "mean": res.mean}
+        cost_fn = self.planning_cost(z_hist, a_hist, z_goal, horizon)
+        res = self.run_cem(cost_fn, z_hist.shape[0], horizon, init_mean)
+        plan, cost = res.best_actions, res.best_cost
+        if self.config.cem_grad_steps:
+            plan, cost = self.refine_by_gradient(cost_fn, plan, cost)
+        return plan, {"cem_costs": res.iteration_costs, "final_cost": cost, "mean": res.mean}
+
+    def refine_by_gradient(self, cost_fn, plan: Tensor, cost: Tensor) -> tuple[Tensor, Tensor]:
+        """cem_grad_steps of Adam on normalised plans (B, T, A) down cost_fn's gradient, clipped to the
+        action box -> the lowest-cost plans seen, the given ones included, and their costs (B,)."""
+        best, best_cost = plan.clone(), cost.clone().float()
+        x = plan.detach().clone().requires_grad_(True)
+        opt = torch.optim.Adam([x], lr=self.config.cem_grad_lr)
+        for step in range(self.config.cem_grad_steps + 1):
+            last = step == self.config.cem_grad_steps
+            with torch.enable_grad() if not last else torch.no_grad():
+                c = cost_fn(x[:, None])[:, 0].float()
+                if not last:  # the actions' gradient only: none into the weights
+                    (x.grad,) = torch.autograd.grad(c.sum(), x)
+            if step:  # step 0 scores the given plan again, the starting point of the descent
+                better = c.detach() < best_cost
+                best[better], best_cost[better] = x.detach()[better], c.detach()[better]
+            if last:
+                break
+            opt.step()
+            with torch.no_grad():
+                x.clamp_(-1.0, 1.0)
+        return best, best_cost
 
     def _prior_proposals(self, b: int, horizon: int, init_mean: Tensor | None) -> Tensor:
         """(B, P [+1], horizon, A) normalised: the stored training windows (their last `horizon`
