@@ -78,13 +78,14 @@ def train_step_time(bf16: bool | None, reps: int) -> float:
     return min(times[1:])
 
 
-def plan_time(bf16: bool | None, micro: int, iterations: int, goals: int = 1, kv_cache: bool = False) -> tuple[float, float]:
+def plan_time(bf16: bool | None, micro: int, iterations: int, goals: int = 1, kv_cache: bool = False,
+              grad_steps: int = 0) -> tuple[float, float]:
     policy = make_policy(plan_bf16=bf16, plan_microbatch=micro, cem_iterations=iterations, horizon=3, seed=0,
-                         plan_kv_cache=kv_cache)
+                         plan_kv_cache=kv_cache, cem_grad_steps=grad_steps)
     cur, goal = torch.rand(goals, 3, 224, 224), torch.rand(goals, 3, 224, 224)
-    policy.config.cem_iterations = 1
+    policy.config.cem_iterations, policy.config.cem_grad_steps = 1, min(grad_steps, 1)
     policy.plan(cur[:1], goal[:1])  # warm-up (one-time allocations)
-    policy.config.cem_iterations = iterations
+    policy.config.cem_iterations, policy.config.cem_grad_steps = iterations, grad_steps
     best = float("inf")
     for _ in range(REPEATS):  # min over repeats: the box is shared, contention only adds time
         t = time.perf_counter()
@@ -103,6 +104,8 @@ def main():
     ap.add_argument("--threads", type=int, default=os.cpu_count())
     ap.add_argument("--repeats", type=int, default=2, help="timed repeats per CEM variant (min is printed)")
     ap.add_argument("--kv-cache-only", action="store_true", help="only the ceiling and the key/value cache comparison")
+    ap.add_argument("--grad-steps-only", action="store_true",
+                    help="only the ceiling and CEM + gradient steps (cem_grad_steps) against CEM with more iterations")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     cfg = DeformWMConfig(device="cpu", cem_prior=False)
@@ -122,6 +125,8 @@ def main():
     plan_flops = S * iters * sum(dynamics_flops(cfg, min(k + 1, cfg.n_history)) for k in range(T))
     if args.kv_cache_only:
         return kv_cache_comparison(cfg, plan_flops, auto)
+    if args.grad_steps_only:
+        return grad_steps_comparison(cfg, auto, goals=2 if args.quick else 4)
     fwd = dynamics_flops(cfg, cfg.n_history)
     step_flops = 3 * fwd * 8  # forward + backward ~ 3x forward, batch 8 (encoder is negligible)
     for bf16 in (False, True):
@@ -158,6 +163,21 @@ def main():
               f"{goals * plan_flops / full / 1e9:.0f} GFLOP/s)  [timed {ran} iterations]", flush=True)
 
     kv_cache_comparison(cfg, plan_flops, auto)
+    grad_steps_comparison(cfg, auto, goals=2 if args.quick else 4)
+
+
+def grad_steps_comparison(cfg: DeformWMConfig, precision: str, goals: int) -> None:
+    """What the gradient steps after CEM (cem_grad_steps) cost against doubling CEM's iterations, in
+    this same run: several goals in one call, the key/value cache on (the planner's defaults)."""
+    iters = cfg.cem_iterations
+    base, _ = plan_time(None, cfg.plan_microbatch, iters, goals=goals, kv_cache=True)
+    for steps in (10, 20):
+        t, _ = plan_time(None, cfg.plan_microbatch, iters, goals=goals, kv_cache=True, grad_steps=steps)
+        print(f"  {precision}, {goals} goals: CEM {cfg.cem_samples} x {iters} {base:5.1f} s, + {steps} gradient steps "
+              f"{t:5.1f} s -> {t / base:.2f}x the time", flush=True)
+    double, _ = plan_time(None, cfg.plan_microbatch, 2 * iters, goals=goals, kv_cache=True)
+    print(f"  {precision}, {goals} goals: CEM {cfg.cem_samples} x {2 * iters} {double:5.1f} s -> {double / base:.2f}x",
+          flush=True)
 
 
 def kv_cache_comparison(cfg: DeformWMConfig, plan_flops: float, precision: str) -> None:

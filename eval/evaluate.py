@@ -255,9 +255,6 @@ def check_numeric_flags(args: EvalConfig) -> None:
             raise ValueError(f"{flag}={value}: expected >= 0")
     if p.grad_steps is not None and p.grad_steps < 0 or p.grad_lr is not None and not p.grad_lr > 0:
         raise ValueError(f"--plan.grad_steps={p.grad_steps} / --plan.grad_lr={p.grad_lr}: expected steps >= 0 and lr > 0")
-    if p.joint and p.grad_steps:
-        raise ValueError(f"--plan.joint=true with --plan.grad_steps={p.grad_steps}: the joint planner has no gradient "
-                         f"steps; drop one of the two")
     if p.joint and len(split_policy_paths(args)) < 2:
         raise ValueError(f"--plan.joint=true needs at least 2 --policy.path checkpoints, got "
                          f"{len(split_policy_paths(args))}")

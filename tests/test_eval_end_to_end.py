@@ -60,7 +60,8 @@ def test_results_json(open_loop, artefacts):
     assert wm["cem"] == {"samples": 4, "iterations": 2, "elites": 2, "keep_elites": 2, "cost_pool": 2, "cost_levels": 1,
                          "cost_space": "latent", "horizon": 1, "prior": 0, "prior_digest": None, "init_std": 1.0,
                          "min_std": 0.05, "momentum": 0.0, "cost": "final", "pick": "best", "disagreement_weight": 0.0,
-                         "uncertainty_weight": 0.0, "bf16": wm["cem"]["bf16"]}  # every planner setting, for eval.quality
+                         "uncertainty_weight": 0.0, "grad_steps": 20, "grad_lr": 0.02,
+                         "bf16": wm["cem"]["bf16"]}  # every planner setting, for eval.quality
     # Nearest-neighbour distances are far below 1 m, so d^2 < d: the squared form is the smaller one.
     assert 0 < noop["mean"]["chamfer_sq"] < noop["mean"]["chamfer_l2"]
 
@@ -309,13 +310,10 @@ def test_joint_plan_is_one_method_over_all_checkpoints(artefacts, tmp_path):
     with pytest.raises(ValueError, match="--plan.joint=true needs at least 2"):
         main([f"--policy.path={ckpt}", f"--goals.path={goals}", f"--output_dir={base / 'joint1'}",
               "--plan.joint=true", "--baselines=false", "--update_cards=false"])
-    with pytest.raises(ValueError, match="--plan.joint=true with --plan.grad_steps=5: the joint planner has no"):
-        main([f"--policy.path={ckpt}", f"--policy.path={other}", f"--goals.path={goals}",
-              f"--output_dir={base / 'joint_gd'}", "--plan.joint=true", "--plan.grad_steps=5", "--update_cards=false"])
     with pytest.raises(ValueError, match=r"--plan.grad_steps=None / --plan.grad_lr=0.0: expected steps >= 0 and lr > 0"):
         main([f"--policy.path={ckpt}", f"--goals.path={goals}", f"--output_dir={base / 'gd_lr0'}",
               "--plan.grad_lr=0", "--update_cards=false"])
-    assert not (base / "joint_gd").exists() and not (base / "gd_lr0").exists()
+    assert not (base / "gd_lr0").exists()
     r = main([f"--policy.path={ckpt}", f"--goals.path={goals}", f"--output_dir={base / 'gd'}", "--baselines=false",
               "--plan.grad_steps=3", "--plan.grad_lr=0.1", "--plan.label=gd3", "--update_cards=false"])
     (m,) = r["methods"].values()

@@ -281,6 +281,17 @@ def test_new_policies_keep_every_elite_and_older_checkpoints_plan_classic_cem(tm
     assert DeformWMPolicy.from_pretrained(tmp_path).config.kept_elites() == 0
 
 
+def test_new_policies_refine_by_gradient_and_older_checkpoints_do_not(tmp_path):
+    policy = DeformWMPolicy(tiny_config(cem_prior=False))
+    assert policy.config.cem_grad_steps == 20
+    policy.save_pretrained(tmp_path)
+    assert DeformWMPolicy.from_pretrained(tmp_path).config.cem_grad_steps == 20
+    cfg = json.loads((tmp_path / "config.json").read_text())
+    del cfg["cem_grad_steps"]  # saved before the field: it executed CEM's plan as it was, and still does
+    (tmp_path / "config.json").write_text(json.dumps(cfg))
+    assert DeformWMPolicy.from_pretrained(tmp_path).config.cem_grad_steps == 0
+
+
 def test_select_action_and_plan_agree_from_a_fresh_episode(policy):
     """deform-eval plans with plan(), lerobot-eval with select_action (history, warm start): from the
     same state, a fresh episode, both must give the same grips."""
@@ -389,7 +400,7 @@ def test_gradient_steps_lower_the_plans_cost_and_report_the_cost_they_reach():
     """cem_grad_steps refines CEM's plan down the rollout's gradient: the same CEM search, a plan in the
     action box whose model cost is lower (never higher) than CEM's, and final_cost its actual cost."""
     torch.manual_seed(0)
-    cem = DeformWMPolicy(tiny_config(seed=3, plan_bf16=False, cem_iterations=3)).eval()
+    cem = DeformWMPolicy(tiny_config(seed=3, plan_bf16=False, cem_iterations=3, cem_grad_steps=0)).eval()
     for dyn in cem.members:  # the zero-initialised delta head would predict "no change" whatever the grips
         torch.nn.init.normal_(dyn.head.weight, std=0.2)
     refined = DeformWMPolicy(tiny_config(seed=3, plan_bf16=False, cem_iterations=3, cem_grad_steps=15,
@@ -403,6 +414,12 @@ def test_gradient_steps_lower_the_plans_cost_and_report_the_cost_they_reach():
     assert (pb >= low - 1e-6).all() and (pb <= high + 1e-6).all() and not np.allclose(pa, pb)
     cost = refined.latent_cost(refined.rollout(cur, pb)[:, -1], refined.encode(goal)).numpy()
     np.testing.assert_allclose(ib["final_cost"], cost, rtol=1e-4, atol=1e-7)
+    with torch.inference_mode():  # as lerobot-eval steps a policy
+        pc, ic = refined.plan(cur, goal)
+        refined.reset()
+        first = refined.select_action({"observation.images.top": cur, "observation.images.goal": goal})
+    np.testing.assert_allclose(pc, pb, atol=1e-6)
+    np.testing.assert_allclose(first.numpy(), pb[:, 0], atol=1e-6)
     with pytest.raises(ValueError, match=r"policy.cem_grad_steps=-1, policy.cem_grad_lr=0.02: expected steps >= 0"):
         tiny_config(cem_grad_steps=-1)
 
@@ -429,11 +446,16 @@ def test_joint_plan_of_one_model_twice_is_its_own_plan():
     twin = DeformWMPolicy(tiny_config(seed=3, plan_bf16=False)).eval()
     twin.load_state_dict(a.state_dict())
     cur, goal = torch.rand(2, 3, 224, 224), torch.rand(2, 3, 224, 224)
-    single, info = a.plan(cur, goal)
-    joint, jinfo = plan_jointly([a, twin], cur, goal)
-    np.testing.assert_allclose(joint, single, atol=1e-6)
     start = a.latent_cost(a.encode(cur), a.encode(goal)).numpy()
-    np.testing.assert_allclose(jinfo["final_cost"], info["final_cost"] / start, rtol=1e-5)
+    plans = []
+    for steps, tol in ((0, 1e-6), (5, 1e-4)):  # Adam's steps do not depend on the gradient's scale either
+        a.config.cem_grad_steps = twin.config.cem_grad_steps = steps
+        with torch.inference_mode():  # as lerobot-eval would call it
+            (single, info), (joint, jinfo) = a.plan(cur, goal), plan_jointly([a, twin], cur, goal)
+        np.testing.assert_allclose(joint, single, atol=tol)
+        np.testing.assert_allclose(jinfo["final_cost"], info["final_cost"] / start, rtol=10 * tol)
+        plans.append(single)
+    assert not np.allclose(*plans)  # the gradient steps moved the plan
 
 
 def test_joint_plan_cost_is_the_members_mean_relative_cost():

@@ -156,10 +156,12 @@ class DeformWMConfig(PreTrainedConfig):
     # latents that keeps only what shows in the pixels (benchmarks/latent_cost_alignment.py ranks
     # shapes by both; the policy README has the figures).
     cem_cost_space: str = "latent"
-    # Gradient steps on CEM's plan through the differentiable rollout (0: none; the cost of shooting
-    # methods refined by gradient, as in CEM-GD hybrids): Adam on the normalised grips, clipped to the
-    # box, the lowest-cost sequence seen kept, so the model's cost of the plan never rises.
-    cem_grad_steps: int = 0
+    # Gradient steps on CEM's plan through the differentiable rollout (CEM-GD hybrids): Adam on the
+    # normalised grips, clipped to the box, the lowest-cost sequence seen kept, so the model's cost of
+    # the plan never rises. 20 by default since 2026-12-22 (measured in the policy README: closer on
+    # both suites at both data budgets, for ~1.1x the plan time); 0: CEM's plan as it is, as
+    # checkpoints saved before the field plan.
+    cem_grad_steps: int = 20
     cem_grad_lr: float = 0.02  # Adam's step in normalised action units (the box is [-1, 1])
     cem_disagreement_weight: float = 0.0  # ensemble_size > 1 only
     cem_uncertainty_weight: float = 0.0  # uncertainty_head only: weight of the predicted variance in the cost

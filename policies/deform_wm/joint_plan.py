@@ -5,7 +5,7 @@ one scale: 1 = no closer than doing nothing). A plan must then look good to ever
 error of one model alone (what CEM exploits in a single model) no longer decides it.
 
 The members must plan in the same action space (one dataset's action range); the first member's
-CEM settings, seed and prior proposals drive the search.
+CEM settings, seed, prior proposals and gradient steps drive the search.
 """
 
 from __future__ import annotations
@@ -28,6 +28,7 @@ def check_members(policies) -> None:
 
 
 @torch.no_grad()
+@torch.inference_mode(False)  # the gradient steps need tensors autograd can save, whoever calls it
 def plan_jointly(policies, current_images, goal_images, horizon: int | None = None) -> tuple[np.ndarray, dict]:
     """Like DeformWMPolicy.plan, for B problems at once; ``final_cost`` is the members' mean
     relative cost of the plan."""
@@ -48,8 +49,11 @@ def plan_jointly(policies, current_images, goal_images, horizon: int | None = No
         return torch.stack([fn(candidates) / ref[:, None].to(candidates.device) for fn, ref in members]).mean(0)
 
     res = lead.run_cem(cost_fn, members[0][1].shape[0], horizon)
-    actions = lead.unnormalize_actions(res.best_actions).cpu().numpy().astype(np.float32)
-    return actions, {"cem_costs": res.iteration_costs.cpu().numpy(), "final_cost": res.best_cost.cpu().numpy(),
+    plan, cost = res.best_actions, res.best_cost
+    if lead.config.cem_grad_steps:  # down the gradient of every member's relative cost at once
+        plan, cost = lead.refine_by_gradient(cost_fn, plan, cost)
+    actions = lead.unnormalize_actions(plan).cpu().numpy().astype(np.float32)
+    return actions, {"cem_costs": res.iteration_costs.cpu().numpy(), "final_cost": cost.cpu().numpy(),
                      "plan_time_s": time.perf_counter() - t0}
 
 

@@ -58,7 +58,7 @@ from .simulator_meta import (CHECKPOINT_SIM_FILE, DATASET_SIM_FILE, cell_centres
 
 
 # config fields added after checkpoints were first saved -> the value those checkpoints behave as
-LEGACY_DEFAULTS = {"temporal_anchor": "last", "cem_prior": False, "cem_keep_elites": 0}
+LEGACY_DEFAULTS = {"temporal_anchor": "last", "cem_prior": False, "cem_keep_elites": 0, "cem_grad_steps": 0}
 
 
 def embedding_std(z: Tensor) -> Tensor:
@@ -526,7 +526,10 @@ class DeformWMPolicy(PreTrainedPolicy):
         res = self.run_cem(cost_fn, z_hist.shape[0], horizon, init_mean)
         plan, cost = res.best_actions, res.best_cost
         if self.config.cem_grad_steps:
-            plan, cost = self.refine_by_gradient(cost_fn, plan, cost)
+            with torch.inference_mode(False):  # lerobot-eval steps policies in inference mode, whose tensors
+                z_hist, a_hist, z_goal = (t.clone() for t in (z_hist, a_hist, z_goal))  # autograd cannot save
+                plan, cost = self.refine_by_gradient(self.planning_cost(z_hist, a_hist, z_goal, horizon),
+                                                     plan.clone(), cost.clone())
         return plan, {"cem_costs": res.iteration_costs, "final_cost": cost, "mean": res.mean}
 
     def refine_by_gradient(self, cost_fn, plan: Tensor, cost: Tensor) -> tuple[Tensor, Tensor]:
