@@ -35,7 +35,8 @@
 # classic CEM (--policy.cem_keep_elites=0, the default before 2026-12-20) so that every row plans as measured; the prior rows turn the
 # prior on at evaluation, the keep4 row elite reuse (--plan.keep_elites=4: the 4 elites of an iteration
 # compete again in the next, session 21), its keep4i10/40/80 rows at other search budgets and keep2 with 2
-# elites kept (session 22); d4px196st1500keep4 elite reuse on the 1,500-step models (session 29).
+# elites kept (session 22); d4px196st1500keep4 elite reuse on the 1,500-step models (session 29); and without
+# gradient steps on CEM's plan (--policy.cem_grad_steps=0, the default before 2026-12-22; the gd rows, session 34).
 # ~4 h of one core per configuration on this 2-core CPU. Results: $OUT/quality.md
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -43,7 +44,7 @@ export HF_HUB_OFFLINE=1 SVT_LOG=1 OMP_NUM_THREADS=1
 OUT=${QUALITY_OUT:-outputs/planning_quality}
 BIN=.venv/bin
 SIM="--sim.n_particles=3000 --sim.grid_size=48"
-MODEL="--policy.depth=3 --policy.width=192 --policy.n_heads=3 --policy.mlp_dim=768 --policy.encoder_input_size=112 --policy.cem_prior=false --policy.cem_keep_elites=0"
+MODEL="--policy.depth=3 --policy.width=192 --policy.n_heads=3 --policy.mlp_dim=768 --policy.encoder_input_size=112 --policy.cem_prior=false --policy.cem_keep_elites=0 --policy.cem_grad_steps=0"
 P50="--plan.prior=true --plan.prior_dataset=$OUT/data60"  # propose the 50 unmoved windows (d4 rows)
 WIDE="--policy.width=384 --policy.n_heads=6 --policy.mlp_dim=1536"  # d4w384: the paper's width at depth 3
 mkdir -p "$OUT"
@@ -157,6 +158,18 @@ evaluate d500d4px196st2450 d500d4px196st2450keep4_prior $P50 --plan.keep_elites=
   --plan.label=prior50keep4  # against d500d4px196st1500keep4_prior: 2450 steps instead of 1500; session 33
 evaluate d500d4px196st2450 d500d4px196st2450_prior --plan.prior=true --plan.keep_elites=0 \
   --plan.label=prior  # its own 490 windows, classic; against d500d4px196st1500_prior; session 33
+# gradient steps on CEM's plan (--plan.grad_steps, the default since 2026-12-22): against the same search without
+# them (d4px196p50keep4_prior, d500d4px196st2450keep4_prior), and 16 x 40 on the 10x model; session 34
+evaluate d4px196 d4px196p50keep4gd20_prior $P50 --plan.keep_elites=4 --plan.grad_steps=20 --plan.grad_lr=0.02 \
+  --plan.label=prior50keep4gd20
+evaluate d4px196 d4px196p50keep4gd20lr05_prior $P50 --plan.keep_elites=4 --plan.grad_steps=20 --plan.grad_lr=0.05 \
+  --plan.label=prior50keep4gd20lr05
+for gd in 20 40; do
+  evaluate d500d4px196st2450 d500d4px196st2450keep4gd${gd}_prior $P50 --plan.keep_elites=4 --plan.grad_steps=$gd \
+    --plan.grad_lr=0.02 --plan.label=prior50keep4gd$gd
+done
+evaluate d500d4px196st2450 d500d4px196st2450keep4i40_prior $P50 --plan.keep_elites=4 --plan.iterations=40 \
+  --plan.label=prior50keep4i40
 evaluate d4ms d4ms_prior $P50 --plan.label=ms_prior50  # against d4px196p50_prior
 evaluate d4w384 d4w384_prior $P50 --plan.label=prior50  # against d4px196p50_prior (the same 750 steps)
 evaluate d4w384st1500 d4w384st1500_prior $P50 --plan.label=prior50  # against d4w384_prior and d4px196st1500_prior
@@ -230,3 +243,7 @@ $BIN/python -m eval.quality "$OUT"/eval_baselines/*/results.json \
   "$OUT"/eval_{d4px196st1500keep4,d500d4px196st1500keep4,d500d4px196st1500,d500d4px196st1500keep4own}_prior/*/results.json \
   "$OUT"/eval_d500d4px196st2450{keep4,}_prior/*/results.json \
   "$OUT"/oracle_16x20prior_keepall_{ih,ood}.json | tee "$OUT/quality_d500d4.md"  # sessions 32-33
+$BIN/python -m eval.quality "$OUT"/eval_baselines/*/results.json \
+  "$OUT"/eval_{d4px196p50keep4,d4px196p50keep4gd20,d4px196p50keep4gd20lr05}_prior/*/results.json \
+  "$OUT"/eval_d500d4px196st2450{keep4,keep4gd20,keep4gd40,keep4i40}_prior/*/results.json \
+  "$OUT"/oracle_16x20prior_keepall_{ih,ood}.json | tee "$OUT/quality_grad_steps.md"  # session 34
