@@ -159,7 +159,7 @@ class DeformWMConfig(PreTrainedConfig):
     # Gradient steps on CEM's plan through the differentiable rollout (CEM-GD hybrids): Adam on the
     # normalised grips, clipped to the box, the lowest-cost sequence seen kept, so the model's cost of
     # the plan never rises. 20 by default since 2026-12-22 (measured in the policy README: closer on
-    # both suites at both data budgets, for ~1.1x the plan time); 0: CEM's plan as it is, as
+    # both suites at both data budgets, for 1.1-1.2x the plan time); 0: CEM's plan as it is, as
     # checkpoints saved before the field plan.
     cem_grad_steps: int = 20
     cem_grad_lr: float = 0.02  # Adam's step in normalised action units (the box is [-1, 1])
