@@ -170,6 +170,8 @@ for gd in 20 40; do
 done
 evaluate d500d4px196st2450 d500d4px196st2450keep4i40_prior $P50 --plan.keep_elites=4 --plan.iterations=40 \
   --plan.label=prior50keep4i40
+evaluate d500d4px196st2450 d500d4px196st2450gd20_prior --plan.prior=true --plan.keep_elites=0 --plan.grad_steps=20 \
+  --plan.grad_lr=0.02 --plan.label=priorgd20  # its own 490 windows, classic; against d500d4px196st2450_prior
 evaluate d4ms d4ms_prior $P50 --plan.label=ms_prior50  # against d4px196p50_prior
 evaluate d4w384 d4w384_prior $P50 --plan.label=prior50  # against d4px196p50_prior (the same 750 steps)
 evaluate d4w384st1500 d4w384st1500_prior $P50 --plan.label=prior50  # against d4w384_prior and d4px196st1500_prior
@@ -245,5 +247,5 @@ $BIN/python -m eval.quality "$OUT"/eval_baselines/*/results.json \
   "$OUT"/oracle_16x20prior_keepall_{ih,ood}.json | tee "$OUT/quality_d500d4.md"  # sessions 32-33
 $BIN/python -m eval.quality "$OUT"/eval_baselines/*/results.json \
   "$OUT"/eval_{d4px196p50keep4,d4px196p50keep4gd20,d4px196p50keep4gd20lr05}_prior/*/results.json \
-  "$OUT"/eval_d500d4px196st2450{keep4,keep4gd20,keep4gd40,keep4i40}_prior/*/results.json \
+  "$OUT"/eval_d500d4px196st2450{keep4,keep4gd20,keep4gd40,keep4i40,,gd20}_prior/*/results.json \
   "$OUT"/oracle_16x20prior_keepall_{ih,ood}.json | tee "$OUT/quality_grad_steps.md"  # session 34
