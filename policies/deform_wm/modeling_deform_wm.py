@@ -536,22 +536,24 @@ class DeformWMPolicy(PreTrainedPolicy):
         """cem_grad_steps of Adam on normalised plans (B, T, A) down cost_fn's gradient, clipped to the
         action box -> the lowest-cost plans seen, the given ones included, and their costs (B,)."""
         best, best_cost = plan.clone(), cost.clone().float()
+
+        def keep(c: Tensor) -> None:
+            better = c < best_cost
+            best[better], best_cost[better] = x.detach()[better], c[better]
+
         x = plan.detach().clone().requires_grad_(True)
         opt = torch.optim.Adam([x], lr=self.config.cem_grad_lr)
-        for step in range(self.config.cem_grad_steps + 1):
-            last = step == self.config.cem_grad_steps
-            with torch.enable_grad() if not last else torch.no_grad():
+        for step in range(self.config.cem_grad_steps):
+            with torch.enable_grad():
                 c = cost_fn(x[:, None])[:, 0].float()
-                if not last:  # the actions' gradient only: none into the weights
-                    (x.grad,) = torch.autograd.grad(c.sum(), x)
-            if step:  # step 0 scores the given plan again, the starting point of the descent
-                better = c.detach() < best_cost
-                best[better], best_cost[better] = x.detach()[better], c.detach()[better]
-            if last:
-                break
+                (x.grad,) = torch.autograd.grad(c.sum(), x)  # the actions' gradient only: none into the weights
+            if step:  # step 0 scores the given plan again, whose cost is known
+                keep(c.detach())
             opt.step()
             with torch.no_grad():
                 x.clamp_(-1.0, 1.0)
+        with torch.no_grad():
+            keep(cost_fn(x[:, None])[:, 0].float())
         return best, best_cost
 
     def _prior_proposals(self, b: int, horizon: int, init_mean: Tensor | None) -> Tensor:
