@@ -104,6 +104,7 @@ class PlanArgs:
     uncertainty_weight: float | None = None
     grad_steps: int | None = None  # policy.cem_grad_steps override: Adam steps on CEM's plan through the model
     grad_lr: float | None = None  # policy.cem_grad_lr override
+    grad_starts: int | None = None  # policy.cem_grad_starts override: how many of CEM's elites the steps refine
     pick: str | None = None  # policy.cem_pick override: "best" (lowest-cost sample) | "mean" (final elite mean)
     # policy.plan_bf16 override: "auto" (bf16 autocast where this device computes bf16 natively, else
     # fp32; policies/deform_wm/precision.py), "true" or "false"; None: the checkpoint's setting.
@@ -255,6 +256,8 @@ def check_numeric_flags(args: EvalConfig) -> None:
             raise ValueError(f"{flag}={value}: expected >= 0")
     if p.grad_steps is not None and p.grad_steps < 0 or p.grad_lr is not None and not p.grad_lr > 0:
         raise ValueError(f"--plan.grad_steps={p.grad_steps} / --plan.grad_lr={p.grad_lr}: expected steps >= 0 and lr > 0")
+    if p.grad_starts is not None and p.grad_starts < 1:
+        raise ValueError(f"--plan.grad_starts={p.grad_starts}: expected >= 1 (CEM's plan and the next best elites)")
     if p.joint and len(split_policy_paths(args)) < 2:
         raise ValueError(f"--plan.joint=true needs at least 2 --policy.path checkpoints, got "
                          f"{len(split_policy_paths(args))}")
@@ -310,6 +313,9 @@ def load_policy(ckpt: Path, args: EvalConfig):
     c.cem_pick = c.cem_pick if p.pick is None else p.pick
     c.cem_grad_steps = c.cem_grad_steps if p.grad_steps is None else p.grad_steps
     c.cem_grad_lr = c.cem_grad_lr if p.grad_lr is None else p.grad_lr
+    c.cem_grad_starts = c.cem_grad_starts if p.grad_starts is None else p.grad_starts
+    if not 1 <= c.cem_grad_starts <= c.cem_elites:
+        raise ValueError(f"--plan.grad_starts={c.cem_grad_starts}: expected 1..elites={c.cem_elites} (of {ckpt})")
     if p.bf16 is not None:
         c.plan_bf16 = BF16_CHOICES[str(p.bf16).lower()]
     if p.prior is not None:
@@ -488,6 +494,7 @@ def planner_settings(c, horizon: int, device) -> dict:
             "cost_space": c.cem_cost_space, "disagreement_weight": c.cem_disagreement_weight,
             "uncertainty_weight": c.cem_uncertainty_weight, "prior": len(prior),
             **({"grad_steps": c.cem_grad_steps, "grad_lr": c.cem_grad_lr} if c.cem_grad_steps else {}),
+            **({"grad_starts": c.cem_grad_starts} if c.cem_grad_steps and c.cem_grad_starts > 1 else {}),
             "prior_digest": hashlib.sha1(json.dumps(prior).encode()).hexdigest()[:12] if prior else None,
             "bf16": use_bf16(device, c.plan_bf16, "plan_bf16")}
 

@@ -424,6 +424,42 @@ def test_gradient_steps_lower_the_plans_cost_and_report_the_cost_they_reach():
         tiny_config(cem_grad_steps=-1)
 
 
+def test_gradient_starts_refine_each_elite_on_its_own_and_execute_the_lowest():
+    """cem_grad_starts = 4: CEM's plan and its next 3 last elites descend independently (each as it would
+    alone), the lowest-cost result is executed, and its cost is never above one start's."""
+    torch.manual_seed(0)
+    search = dict(seed=3, plan_bf16=False, cem_samples=8, cem_elites=4, cem_iterations=3, cem_grad_steps=8,
+                  cem_grad_lr=0.05)
+    one = DeformWMPolicy(tiny_config(**search)).eval()
+    for dyn in one.members:
+        torch.nn.init.normal_(dyn.head.weight, std=0.2)
+    four = DeformWMPolicy(tiny_config(**search, cem_grad_starts=4)).eval()
+    four.load_state_dict(one.state_dict())
+    cur, goal = torch.rand(3, 3, 224, 224), torch.rand(3, 3, 224, 224)
+    (pa, ia), (pb, ib) = one.plan(cur, goal), four.plan(cur, goal)
+    np.testing.assert_allclose(ia["cem_costs"], ib["cem_costs"], rtol=1e-5)  # one search
+    assert (ib["final_cost"] <= ia["final_cost"] * (1 + 1e-5)).all() and (ib["final_cost"] < 0.99 * ia["final_cost"]).any()
+    cost = four.latent_cost(four.rollout(cur, pb)[:, -1], four.encode(goal)).numpy()
+    np.testing.assert_allclose(ib["final_cost"], cost, rtol=1e-4, atol=1e-7)
+
+    z0, zg, horizon = four.encode(cur), four.encode(goal), four.config.horizon
+    cost_fn = four.planning_cost(z0[:, None], z0.new_zeros(3, 0, 4), zg, horizon)
+    with torch.no_grad():
+        res = four.run_cem(cost_fn, 3, horizon)
+        starts, costs = four.gradient_starts(res)
+        assert starts.shape == (3, 4, horizon, 4) and torch.equal(starts[:, 0], res.best_actions)
+        np.testing.assert_allclose(costs.numpy(), cost_fn(starts).numpy(), rtol=1e-5)
+    plan, best = four.refine_by_gradient(cost_fn, starts, costs)
+    alone = [four.refine_by_gradient(cost_fn, starts[:, k : k + 1], costs[:, k : k + 1]) for k in range(4)]
+    alone_cost = torch.stack([c for _, c in alone], dim=1)  # (B, 4)
+    np.testing.assert_allclose(best.numpy(), alone_cost.min(dim=1).values.numpy(), rtol=1e-4)
+    pick = alone_cost.argmin(dim=1)
+    for b in range(3):
+        np.testing.assert_allclose(plan[b].numpy(), alone[int(pick[b])][0][b].numpy(), atol=1e-4)
+    with pytest.raises(ValueError, match=r"policy.cem_grad_starts=5: expected 1..cem_elites=4"):
+        tiny_config(**search, cem_grad_starts=5)
+
+
 def _untrained_pair(seed_b: int):
     """Two tiny policies whose dynamics predict change (the zero-initialised delta head would not)."""
     torch.manual_seed(0)

@@ -163,6 +163,9 @@ class DeformWMConfig(PreTrainedConfig):
     # checkpoints saved before the field plan.
     cem_grad_steps: int = 20
     cem_grad_lr: float = 0.02  # Adam's step in normalised action units (the box is [-1, 1])
+    # How many of CEM's plans the steps refine, each on its own (CEM-GD: its plan and the next best
+    # elites of its last iteration, at most cem_elites); the lowest-cost result is executed. 1: CEM's plan.
+    cem_grad_starts: int = 1
     cem_disagreement_weight: float = 0.0  # ensemble_size > 1 only
     cem_uncertainty_weight: float = 0.0  # uncertainty_head only: weight of the predicted variance in the cost
     # CEM first scores the training episodes' own horizon-grip sequences (and the warm start) and
@@ -231,6 +234,9 @@ class DeformWMConfig(PreTrainedConfig):
         if self.cem_grad_steps < 0 or not self.cem_grad_lr > 0:
             raise ValueError(f"policy.cem_grad_steps={self.cem_grad_steps}, policy.cem_grad_lr={self.cem_grad_lr}: "
                              f"expected steps >= 0 and lr > 0")
+        if not 1 <= self.cem_grad_starts <= self.cem_elites:
+            raise ValueError(f"policy.cem_grad_starts={self.cem_grad_starts}: expected 1..cem_elites={self.cem_elites} "
+                             "(CEM's plan and the next best of its last elites)")
         if self.cem_keep_elites is not None and not 0 <= self.cem_keep_elites <= self.cem_elites:
             raise ValueError(f"policy.cem_keep_elites={self.cem_keep_elites}: expected 0..cem_elites={self.cem_elites} "
                              "or null (all of them)")

@@ -51,7 +51,7 @@ def plan_jointly(policies, current_images, goal_images, horizon: int | None = No
     res = lead.run_cem(cost_fn, members[0][1].shape[0], horizon)
     plan, cost = res.best_actions, res.best_cost
     if lead.config.cem_grad_steps:  # down the gradient of every member's relative cost at once
-        plan, cost = lead.refine_by_gradient(cost_fn, plan, cost)
+        plan, cost = lead.refine_by_gradient(cost_fn, *lead.gradient_starts(res))
     actions = lead.unnormalize_actions(plan).cpu().numpy().astype(np.float32)
     return actions, {"cem_costs": res.iteration_costs.cpu().numpy(), "final_cost": cost.cpu().numpy(),
                      "plan_time_s": time.perf_counter() - t0}

@@ -528,33 +528,46 @@ class DeformWMPolicy(PreTrainedPolicy):
         if self.config.cem_grad_steps:
             with torch.inference_mode(False):  # lerobot-eval steps policies in inference mode, whose tensors
                 z_hist, a_hist, z_goal = (t.clone() for t in (z_hist, a_hist, z_goal))  # autograd cannot save
+                starts, costs = (t.clone() for t in self.gradient_starts(res))
                 plan, cost = self.refine_by_gradient(self.planning_cost(z_hist, a_hist, z_goal, horizon),
-                                                     plan.clone(), cost.clone())
+                                                     starts, costs)
         return plan, {"cem_costs": res.iteration_costs, "final_cost": cost, "mean": res.mean}
 
-    def refine_by_gradient(self, cost_fn, plan: Tensor, cost: Tensor) -> tuple[Tensor, Tensor]:
-        """cem_grad_steps of Adam on normalised plans (B, T, A) down cost_fn's gradient, clipped to the
-        action box -> the lowest-cost plans seen, the given ones included, and their costs (B,)."""
-        best, best_cost = plan.clone(), cost.clone().float()
+    def refine_by_gradient(self, cost_fn, plans: Tensor, costs: Tensor) -> tuple[Tensor, Tensor]:
+        """cem_grad_steps of Adam on normalised plans (B, S, T, A), each of the S starts on its own, down
+        cost_fn's gradient, clipped to the action box -> per problem the lowest-cost plan seen over all
+        starts and steps, the given ones included (B, T, A), and its cost (B,)."""
+        best, best_cost = plans.clone(), costs.clone().float()
 
         def keep(c: Tensor) -> None:
             better = c < best_cost
             best[better], best_cost[better] = x.detach()[better], c[better]
 
-        x = plan.detach().clone().requires_grad_(True)
+        x = plans.detach().clone().requires_grad_(True)
         opt = torch.optim.Adam([x], lr=self.config.cem_grad_lr)
         for step in range(self.config.cem_grad_steps):
             with torch.enable_grad():
-                c = cost_fn(x[:, None])[:, 0].float()
+                c = cost_fn(x).float()
                 (x.grad,) = torch.autograd.grad(c.sum(), x)  # the actions' gradient only: none into the weights
-            if step:  # step 0 scores the given plan again, whose cost is known
+            if step:  # step 0 scores the given plans again, whose costs are known
                 keep(c.detach())
             opt.step()
             with torch.no_grad():
                 x.clamp_(-1.0, 1.0)
         with torch.no_grad():
-            keep(cost_fn(x[:, None])[:, 0].float())
-        return best, best_cost
+            keep(cost_fn(x).float())
+        pick = best_cost.argmin(dim=1)
+        rows = torch.arange(best.shape[0], device=best.device)
+        return best[rows, pick], best_cost[rows, pick]
+
+    def gradient_starts(self, res) -> tuple[Tensor, Tensor]:
+        """CEM's plan and the next cem_grad_starts - 1 of its last elites: (B, S, T, A), (B, S)."""
+        extra = self.config.cem_grad_starts - 1
+        plans, costs = res.best_actions[:, None], res.best_cost[:, None].float()
+        if extra and res.elites is not None:
+            plans = torch.cat([plans, res.elites[:, 1 : 1 + extra]], dim=1)
+            costs = torch.cat([costs, res.elite_cost[:, 1 : 1 + extra].float()], dim=1)
+        return plans, costs
 
     def _prior_proposals(self, b: int, horizon: int, init_mean: Tensor | None) -> Tensor:
         """(B, P [+1], horizon, A) normalised: the stored training windows (their last `horizon`

@@ -33,6 +33,8 @@ class CEMResult:
     mean: torch.Tensor  # (B, T, A) final mean, for a warm start
     std: torch.Tensor  # (B, T, A)
     prior_cost: torch.Tensor | None = None  # (B,) the best proposal's cost, when a prior was scored
+    elites: torch.Tensor | None = None  # (B, K, T, A) the last iteration's elites (the prior's with 0), best first
+    elite_cost: torch.Tensor | None = None  # (B, K) their costs
 
 
 @torch.no_grad()
@@ -56,7 +58,7 @@ def cem_plan(cost_fn, n_problems: int, horizon: int, action_dim: int, *, samples
     mean = torch.zeros(shape, device=device) if init_mean is None else init_mean.to(device).clone()
     std = torch.full(shape, float(init_std), device=device)
     best_actions, best_cost = mean.clamp(-1, 1).clone(), torch.full((n_problems,), float("inf"), device=device)
-    history, prior_cost = [], None
+    history, prior_cost, elite, elite_cost = [], None, None, None
     kept, kept_cost = mean.new_zeros(n_problems, 0, *shape[1:]), best_cost.new_zeros(n_problems, 0)
     rows = torch.arange(n_problems, device=device)
     if prior is not None:
@@ -92,4 +94,4 @@ def cem_plan(cost_fn, n_problems: int, horizon: int, action_dim: int, *, samples
         best_actions = mean.clamp(-1.0, 1.0)
         best_cost = cost_fn(best_actions[:, None]).float()[:, 0]
     iteration_costs = torch.stack(history, dim=1) if history else best_cost.new_zeros(n_problems, 0)
-    return CEMResult(best_actions, best_cost, iteration_costs, mean, std, prior_cost)
+    return CEMResult(best_actions, best_cost, iteration_costs, mean, std, prior_cost, elite, elite_cost)
