@@ -10,6 +10,7 @@ in the same run; these last two in the default precision (bf16 where native, els
 
     .venv/bin/python benchmarks/world_model.py            # full
     .venv/bin/python benchmarks/world_model.py --quick    # fewer repeats
+    .venv/bin/python benchmarks/world_model.py --grad-steps-only --study-model  # the study's model's plan times
 """
 
 from __future__ import annotations
@@ -54,6 +55,7 @@ def dynamics_flops(cfg: DeformWMConfig, frames: int, key_frames: int | None = No
 
 def make_policy(**kw) -> DeformWMPolicy:
     kw.setdefault("camera_view_size", RenderConfig().view_size)  # what deform-export's meta would give
+    kw = MODEL | kw
     cfg = DeformWMConfig(device="cpu", cem_prior=False, input_features={"observation.images.top": PolicyFeature(FeatureType.VISUAL, (3, 224, 224))},
                          output_features={"action": PolicyFeature(FeatureType.ACTION, (4,))}, **kw)
     return DeformWMPolicy(cfg)
@@ -79,9 +81,9 @@ def train_step_time(bf16: bool | None, reps: int) -> float:
 
 
 def plan_time(bf16: bool | None, micro: int, iterations: int, goals: int = 1, kv_cache: bool = False,
-              grad_steps: int = 0) -> tuple[float, float]:
+              grad_steps: int = 0, grad_starts: int = 1) -> tuple[float, float]:
     policy = make_policy(plan_bf16=bf16, plan_microbatch=micro, cem_iterations=iterations, horizon=3, seed=0,
-                         plan_kv_cache=kv_cache, cem_grad_steps=grad_steps)
+                         plan_kv_cache=kv_cache, cem_grad_steps=grad_steps, cem_grad_starts=grad_starts)
     cur, goal = torch.rand(goals, 3, 224, 224), torch.rand(goals, 3, 224, 224)
     policy.config.cem_iterations, policy.config.cem_grad_steps = 1, min(grad_steps, 1)
     policy.plan(cur[:1], goal[:1])  # warm-up (one-time allocations)
@@ -95,10 +97,13 @@ def plan_time(bf16: bool | None, micro: int, iterations: int, goals: int = 1, kv
 
 
 REPEATS = 1
+MODEL: dict = {}  # config overrides of the model timed (--study-model); empty: the paper's size
+# scripts/planning_quality.sh's px196 model (depth 3, width 192, 196 px): the planning study's plan times
+STUDY_MODEL = dict(depth=3, width=192, n_heads=3, mlp_dim=768, encoder_input_size=196)
 
 
 def main():
-    global REPEATS
+    global REPEATS, MODEL
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--threads", type=int, default=os.cpu_count())
@@ -106,9 +111,12 @@ def main():
     ap.add_argument("--kv-cache-only", action="store_true", help="only the ceiling and the key/value cache comparison")
     ap.add_argument("--grad-steps-only", action="store_true",
                     help="only the ceiling and CEM + gradient steps (cem_grad_steps) against CEM with more iterations")
+    ap.add_argument("--study-model", action="store_true",
+                    help="time the planning study's model (scripts/planning_quality.sh: depth 3, width 192, 196 px)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    cfg = DeformWMConfig(device="cpu", cem_prior=False)
+    MODEL = STUDY_MODEL if args.study_model else {}
+    cfg = DeformWMConfig(device="cpu", cem_prior=False, **MODEL)
     reps = 1 if args.quick else 3
     REPEATS = 1 if args.quick else args.repeats
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; model: {cfg.n_history} x {cfg.n_patches} tokens, "
@@ -167,14 +175,18 @@ def main():
 
 
 def grad_steps_comparison(cfg: DeformWMConfig, precision: str, goals: int) -> None:
-    """What the gradient steps after CEM (cem_grad_steps) cost against doubling CEM's iterations, in
-    this same run: several goals in one call, the key/value cache on (the planner's defaults)."""
+    """What the gradient steps after CEM (cem_grad_steps; from cem_elites starts too) cost against doubling
+    CEM's iterations, in this same run: several goals in one call, the key/value cache on (the planner's defaults)."""
     iters = cfg.cem_iterations
     base, _ = plan_time(None, cfg.plan_microbatch, iters, goals=goals, kv_cache=True)
     for steps in (10, 20):
         t, _ = plan_time(None, cfg.plan_microbatch, iters, goals=goals, kv_cache=True, grad_steps=steps)
         print(f"  {precision}, {goals} goals: CEM {cfg.cem_samples} x {iters} {base:5.1f} s, + {steps} gradient steps "
               f"{t:5.1f} s -> {t / base:.2f}x the time", flush=True)
+    starts = cfg.cem_elites
+    t, _ = plan_time(None, cfg.plan_microbatch, iters, goals=goals, kv_cache=True, grad_steps=20, grad_starts=starts)
+    print(f"  {precision}, {goals} goals: + 20 gradient steps from {starts} starts (cem_grad_starts) {t:5.1f} s -> "
+          f"{t / base:.2f}x", flush=True)
     double, _ = plan_time(None, cfg.plan_microbatch, 2 * iters, goals=goals, kv_cache=True)
     print(f"  {precision}, {goals} goals: CEM {cfg.cem_samples} x {2 * iters} {double:5.1f} s -> {double / base:.2f}x",
           flush=True)
