@@ -36,7 +36,8 @@
 # prior on at evaluation, the keep4 row elite reuse (--plan.keep_elites=4: the 4 elites of an iteration
 # compete again in the next, session 21), its keep4i10/40/80 rows at other search budgets and keep2 with 2
 # elites kept (session 22); d4px196st1500keep4 elite reuse on the 1,500-step models (session 29); and without
-# gradient steps on CEM's plan (--policy.cem_grad_steps=0, the default before 2026-12-22; the gd rows, session 34).
+# gradient steps on CEM's plan (--policy.cem_grad_steps=0, the default before 2026-12-22; the gd rows, session 34);
+# the steps from 4 starts (gd20s4) and the gd0 / gd20 pairs on 15 + 15 fresh goals (fresh_*, session 35).
 # ~4 h of one core per configuration on this 2-core CPU. Results: $OUT/quality.md
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -172,6 +173,34 @@ evaluate d500d4px196st2450 d500d4px196st2450keep4i40_prior $P50 --plan.keep_elit
   --plan.label=prior50keep4i40
 evaluate d500d4px196st2450 d500d4px196st2450gd20_prior --plan.prior=true --plan.keep_elites=0 --plan.grad_steps=20 \
   --plan.grad_lr=0.02 --plan.label=priorgd20  # its own 490 windows, classic; against d500d4px196st2450_prior
+# gradient steps from CEM's plan and its next 3 last elites (--plan.grad_starts=4), against one start (the gd20 rows),
+# and the 10x model's own 490 windows with 4 elites kept and the steps; session 35
+evaluate d4px196 d4px196p50keep4gd20s4_prior $P50 --plan.keep_elites=4 --plan.grad_steps=20 --plan.grad_lr=0.02 \
+  --plan.grad_starts=4 --plan.label=prior50keep4gd20s4
+evaluate d500d4px196st2450 d500d4px196st2450keep4gd20s4_prior $P50 --plan.keep_elites=4 --plan.grad_steps=20 \
+  --plan.grad_lr=0.02 --plan.grad_starts=4 --plan.label=prior50keep4gd20s4
+evaluate d500d4px196st2450 d500d4px196st2450keep4gd20own_prior --plan.prior=true --plan.keep_elites=4 --plan.grad_steps=20 \
+  --plan.grad_lr=0.02 --plan.label=priorkeep4gd20  # against d500d4px196st2450gd20_prior (classic)
+# fresh goals, never evaluated before (goals 15-29 of each suite: seeds 3,000,015-3,000,029 and 1,000,015-1,000,029),
+# with and without the gradient steps on both models: does session 34's default hold on goals it was not chosen on?
+F="$OUT/fresh_baselines"
+[ -f "$F/in_horizon/results.json" ] || $BIN/deform-eval --goals.min_grips=3 --goals.max_grips=3 --goals.seed_base=3000015 \
+  --goals.num=15 --random.draws=2 --output_dir="$F/in_horizon" $SIM
+[ -f "$F/ood/results.json" ] || $BIN/deform-eval --goals.min_grips=4 --goals.max_grips=6 --goals.seed_base=1000015 \
+  --goals.num=15 --random.draws=2 --output_dir="$F/ood" $SIM
+fresh() {  # fresh NAME TAG FLAGS...: the 3 seeds on the fresh goals of each suite
+  for suite in in_horizon ood; do
+    [ -f "$OUT/fresh_$2/$suite/results.json" ] && continue
+    $BIN/deform-eval --policy.path="$OUT/train/${1}_s0,$OUT/train/${1}_s1,$OUT/train/${1}_s2" --goals.path="$F/$suite/goals" \
+      --baselines=false --update_cards=false --output_dir="$OUT/fresh_$2/$suite" "${@:3}"
+  done
+}
+for gd in 0 20; do
+  fresh d4px196 d4px196p50keep4gd$gd $P50 --plan.keep_elites=4 --plan.grad_steps=$gd --plan.grad_lr=0.02 \
+    --plan.label=prior50keep4gd$gd
+  fresh d500d4px196st2450 d500d4px196st2450keep4gd$gd $P50 --plan.keep_elites=4 --plan.grad_steps=$gd --plan.grad_lr=0.02 \
+    --plan.label=prior50keep4gd$gd
+done
 evaluate d4ms d4ms_prior $P50 --plan.label=ms_prior50  # against d4px196p50_prior
 evaluate d4w384 d4w384_prior $P50 --plan.label=prior50  # against d4px196p50_prior (the same 750 steps)
 evaluate d4w384st1500 d4w384st1500_prior $P50 --plan.label=prior50  # against d4w384_prior and d4px196st1500_prior
@@ -249,3 +278,7 @@ $BIN/python -m eval.quality "$OUT"/eval_baselines/*/results.json \
   "$OUT"/eval_{d4px196p50keep4,d4px196p50keep4gd20,d4px196p50keep4gd20lr05}_prior/*/results.json \
   "$OUT"/eval_d500d4px196st2450{keep4,keep4gd20,keep4gd40,keep4i40,,gd20}_prior/*/results.json \
   "$OUT"/oracle_16x20prior_keepall_{ih,ood}.json | tee "$OUT/quality_grad_steps.md"  # session 34
+$BIN/python -m eval.quality "$OUT"/eval_baselines/*/results.json \
+  "$OUT"/eval_{d4px196p50keep4gd20,d4px196p50keep4gd20s4}_prior/*/results.json \
+  "$OUT"/eval_d500d4px196st2450{keep4gd20,keep4gd20s4,gd20,keep4gd20own}_prior/*/results.json | tee "$OUT/quality_grad_starts.md"
+$BIN/python -m eval.quality "$F"/*/results.json "$OUT"/fresh_*/*/results.json | tee "$OUT/quality_fresh.md"  # session 35
