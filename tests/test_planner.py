@@ -441,6 +441,12 @@ def test_gradient_starts_refine_each_elite_on_its_own_and_execute_the_lowest():
     assert (ib["final_cost"] <= ia["final_cost"] * (1 + 1e-5)).all() and (ib["final_cost"] < 0.99 * ia["final_cost"]).any()
     cost = four.latent_cost(four.rollout(cur, pb)[:, -1], four.encode(goal)).numpy()
     np.testing.assert_allclose(ib["final_cost"], cost, rtol=1e-4, atol=1e-7)
+    with torch.inference_mode():  # as lerobot-eval steps a policy: the starts come out of inference mode too
+        pc, _ = four.plan(cur, goal)
+        four.reset()
+        first = four.select_action({"observation.images.top": cur, "observation.images.goal": goal})
+    np.testing.assert_allclose(pc, pb, atol=1e-6)
+    np.testing.assert_allclose(first.numpy(), pb[:, 0], atol=1e-6)
 
     z0, zg, horizon = four.encode(cur), four.encode(goal), four.config.horizon
     cost_fn = four.planning_cost(z0[:, None], z0.new_zeros(3, 0, 4), zg, horizon)
