@@ -201,6 +201,8 @@ for gd in 0 20; do
   fresh d500d4px196st2450 d500d4px196st2450keep4gd$gd $P50 --plan.keep_elites=4 --plan.grad_steps=$gd --plan.grad_lr=0.02 \
     --plan.label=prior50keep4gd$gd
 done
+fresh d500d4px196st2450 d500d4px196st2450keep4gd40 $P50 --plan.keep_elites=4 --plan.grad_steps=40 --plan.grad_lr=0.02 \
+  --plan.label=prior50keep4gd40
 evaluate d4ms d4ms_prior $P50 --plan.label=ms_prior50  # against d4px196p50_prior
 evaluate d4w384 d4w384_prior $P50 --plan.label=prior50  # against d4px196p50_prior (the same 750 steps)
 evaluate d4w384st1500 d4w384st1500_prior $P50 --plan.label=prior50  # against d4w384_prior and d4px196st1500_prior
