@@ -201,7 +201,10 @@ for gd in 0 20; do
   fresh d500d4px196st2450 d500d4px196st2450keep4gd$gd $P50 --plan.keep_elites=4 --plan.grad_steps=$gd --plan.grad_lr=0.02 \
     --plan.label=prior50keep4gd$gd
 done
-fresh d500d4px196st2450 d500d4px196st2450keep4gd40 $P50 --plan.keep_elites=4 --plan.grad_steps=40 --plan.grad_lr=0.02 \
+for name in d4px196 d500d4px196st2450; do  # 40 steps on the fresh goals; the 50-episode model also on the study's
+  fresh $name ${name}keep4gd40 $P50 --plan.keep_elites=4 --plan.grad_steps=40 --plan.grad_lr=0.02 --plan.label=prior50keep4gd40
+done
+evaluate d4px196 d4px196p50keep4gd40_prior $P50 --plan.keep_elites=4 --plan.grad_steps=40 --plan.grad_lr=0.02 \
   --plan.label=prior50keep4gd40
 evaluate d4ms d4ms_prior $P50 --plan.label=ms_prior50  # against d4px196p50_prior
 evaluate d4w384 d4w384_prior $P50 --plan.label=prior50  # against d4px196p50_prior (the same 750 steps)
