@@ -528,9 +528,8 @@ class DeformWMPolicy(PreTrainedPolicy):
         if self.config.cem_grad_steps:
             with torch.inference_mode(False):  # lerobot-eval steps policies in inference mode, whose tensors
                 z_hist, a_hist, z_goal = (t.clone() for t in (z_hist, a_hist, z_goal))  # autograd cannot save
-                starts, costs = (t.clone() for t in self.gradient_starts(res))
                 plan, cost = self.refine_by_gradient(self.planning_cost(z_hist, a_hist, z_goal, horizon),
-                                                     starts, costs)
+                                                     *self.gradient_starts(res))  # it copies the starts
         return plan, {"cem_costs": res.iteration_costs, "final_cost": cost, "mean": res.mean}
 
     def refine_by_gradient(self, cost_fn, plans: Tensor, costs: Tensor) -> tuple[Tensor, Tensor]:
@@ -564,7 +563,7 @@ class DeformWMPolicy(PreTrainedPolicy):
         """CEM's plan and the next cem_grad_starts - 1 of its last elites: (B, S, T, A), (B, S)."""
         extra = self.config.cem_grad_starts - 1
         plans, costs = res.best_actions[:, None], res.best_cost[:, None].float()
-        if extra and res.elites is not None:
+        if extra:
             plans = torch.cat([plans, res.elites[:, 1 : 1 + extra]], dim=1)
             costs = torch.cat([costs, res.elite_cost[:, 1 : 1 + extra].float()], dim=1)
         return plans, costs
