@@ -105,6 +105,8 @@ class PlanArgs:
     grad_steps: int | None = None  # policy.cem_grad_steps override: Adam steps on CEM's plan through the model
     grad_lr: float | None = None  # policy.cem_grad_lr override
     grad_starts: int | None = None  # policy.cem_grad_starts override: how many of CEM's elites the steps refine
+    grad_noise: float | None = None  # policy.cem_grad_noise override: the steps' cost smoothed over perturbations
+    grad_draws: int | None = None  # policy.cem_grad_draws override: how many perturbations
     pick: str | None = None  # policy.cem_pick override: "best" (lowest-cost sample) | "mean" (final elite mean)
     # policy.plan_bf16 override: "auto" (bf16 autocast where this device computes bf16 natively, else
     # fp32; policies/deform_wm/precision.py), "true" or "false"; None: the checkpoint's setting.
@@ -256,6 +258,9 @@ def check_numeric_flags(args: EvalConfig) -> None:
             raise ValueError(f"{flag}={value}: expected >= 0")
     if p.grad_steps is not None and p.grad_steps < 0 or p.grad_lr is not None and not p.grad_lr > 0:
         raise ValueError(f"--plan.grad_steps={p.grad_steps} / --plan.grad_lr={p.grad_lr}: expected steps >= 0 and lr > 0")
+    if p.grad_noise is not None and not 0 <= p.grad_noise < float("inf") or p.grad_draws is not None and p.grad_draws < 1:
+        raise ValueError(f"--plan.grad_noise={p.grad_noise} / --plan.grad_draws={p.grad_draws}: expected a finite "
+                         "noise >= 0 and draws >= 1")
     if p.grad_starts is not None and p.grad_starts < 1:
         raise ValueError(f"--plan.grad_starts={p.grad_starts}: expected >= 1 (CEM's plan and the next best elites)")
     if p.joint and len(split_policy_paths(args)) < 2:
@@ -314,6 +319,8 @@ def load_policy(ckpt: Path, args: EvalConfig):
     c.cem_grad_steps = c.cem_grad_steps if p.grad_steps is None else p.grad_steps
     c.cem_grad_lr = c.cem_grad_lr if p.grad_lr is None else p.grad_lr
     c.cem_grad_starts = c.cem_grad_starts if p.grad_starts is None else p.grad_starts
+    c.cem_grad_noise = c.cem_grad_noise if p.grad_noise is None else p.grad_noise
+    c.cem_grad_draws = c.cem_grad_draws if p.grad_draws is None else p.grad_draws
     if not 1 <= c.cem_grad_starts <= c.cem_elites:
         raise ValueError(f"--plan.grad_starts={c.cem_grad_starts}: expected 1..elites={c.cem_elites} (of {ckpt})")
     if p.bf16 is not None:
@@ -495,6 +502,8 @@ def planner_settings(c, horizon: int, device) -> dict:
             "uncertainty_weight": c.cem_uncertainty_weight, "prior": len(prior),
             **({"grad_steps": c.cem_grad_steps, "grad_lr": c.cem_grad_lr} if c.cem_grad_steps else {}),
             **({"grad_starts": c.cem_grad_starts} if c.cem_grad_steps and c.cem_grad_starts > 1 else {}),
+            **({"grad_noise": c.cem_grad_noise, "grad_draws": c.cem_grad_draws}
+               if c.cem_grad_steps and c.cem_grad_noise else {}),
             "prior_digest": hashlib.sha1(json.dumps(prior).encode()).hexdigest()[:12] if prior else None,
             "bf16": use_bf16(device, c.plan_bf16, "plan_bf16")}
 

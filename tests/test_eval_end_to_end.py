@@ -315,11 +315,15 @@ def test_joint_plan_is_one_method_over_all_checkpoints(artefacts, tmp_path):
               "--plan.grad_lr=0", "--update_cards=false"])
     assert not (base / "gd_lr0").exists()
     r = main([f"--policy.path={ckpt}", f"--goals.path={goals}", f"--output_dir={base / 'gd'}", "--baselines=false",
-              "--plan.grad_steps=3", "--plan.grad_lr=0.1", "--plan.grad_starts=2", "--plan.label=gd3",
-              "--update_cards=false"])
+              "--plan.grad_steps=3", "--plan.grad_lr=0.1", "--plan.grad_starts=2", "--plan.grad_noise=0.05",
+              "--plan.grad_draws=2", "--plan.label=gd3", "--update_cards=false"])
     (m,) = r["methods"].values()
     assert m["cem"]["grad_steps"] == 3 and m["cem"]["grad_lr"] == 0.1  # so eval.quality keeps the runs apart
-    assert m["cem"]["grad_starts"] == 2
+    assert m["cem"]["grad_starts"] == 2 and m["cem"]["grad_noise"] == 0.05 and m["cem"]["grad_draws"] == 2
+    with pytest.raises(ValueError, match=r"--plan.grad_noise=-0.1 / --plan.grad_draws=None: expected a finite"):
+        main([f"--policy.path={ckpt}", f"--goals.path={goals}", f"--output_dir={base / 'gd_noise'}",
+              "--plan.grad_noise=-0.1", "--update_cards=false"])
+    assert not (base / "gd_noise").exists()
     with pytest.raises(ValueError, match=r"--plan.grad_starts=3: expected 1..elites=2 \(of .*run"):
         main([f"--policy.path={ckpt}", f"--goals.path={goals}", f"--output_dir={base / 'gd_starts3'}",
               "--plan.grad_starts=3", "--update_cards=false"])

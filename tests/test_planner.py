@@ -396,6 +396,16 @@ def test_cost_space_errors_name_the_field(kw, expected):
         tiny_config(**kw)
 
 
+def assert_same_plan_under_inference_mode(policy, cur, goal, plan):
+    """As lerobot-eval steps a policy: plan() and the first select_action() grip give the same plan."""
+    with torch.inference_mode():
+        again, _ = policy.plan(cur, goal)
+        policy.reset()
+        first = policy.select_action({"observation.images.top": cur, "observation.images.goal": goal})
+    np.testing.assert_allclose(again, plan, atol=1e-6)
+    np.testing.assert_allclose(first.numpy(), plan[:, 0], atol=1e-6)
+
+
 def test_gradient_steps_lower_the_plans_cost_and_report_the_cost_they_reach():
     """cem_grad_steps refines CEM's plan down the rollout's gradient: the same CEM search, a plan in the
     action box whose model cost is lower (never higher) than CEM's, and final_cost its actual cost."""
@@ -414,12 +424,7 @@ def test_gradient_steps_lower_the_plans_cost_and_report_the_cost_they_reach():
     assert (pb >= low - 1e-6).all() and (pb <= high + 1e-6).all() and not np.allclose(pa, pb)
     cost = refined.latent_cost(refined.rollout(cur, pb)[:, -1], refined.encode(goal)).numpy()
     np.testing.assert_allclose(ib["final_cost"], cost, rtol=1e-4, atol=1e-7)
-    with torch.inference_mode():  # as lerobot-eval steps a policy
-        pc, ic = refined.plan(cur, goal)
-        refined.reset()
-        first = refined.select_action({"observation.images.top": cur, "observation.images.goal": goal})
-    np.testing.assert_allclose(pc, pb, atol=1e-6)
-    np.testing.assert_allclose(first.numpy(), pb[:, 0], atol=1e-6)
+    assert_same_plan_under_inference_mode(refined, cur, goal, pb)
     with pytest.raises(ValueError, match=r"policy.cem_grad_steps=-1, policy.cem_grad_lr=0.02: expected steps >= 0"):
         tiny_config(cem_grad_steps=-1)
 
@@ -441,12 +446,7 @@ def test_gradient_starts_refine_each_elite_on_its_own_and_execute_the_lowest():
     assert (ib["final_cost"] <= ia["final_cost"] * (1 + 1e-5)).all() and (ib["final_cost"] < 0.99 * ia["final_cost"]).any()
     cost = four.latent_cost(four.rollout(cur, pb)[:, -1], four.encode(goal)).numpy()
     np.testing.assert_allclose(ib["final_cost"], cost, rtol=1e-4, atol=1e-7)
-    with torch.inference_mode():  # as lerobot-eval steps a policy: the starts come out of inference mode too
-        pc, _ = four.plan(cur, goal)
-        four.reset()
-        first = four.select_action({"observation.images.top": cur, "observation.images.goal": goal})
-    np.testing.assert_allclose(pc, pb, atol=1e-6)
-    np.testing.assert_allclose(first.numpy(), pb[:, 0], atol=1e-6)
+    assert_same_plan_under_inference_mode(four, cur, goal, pb)
 
     z0, zg, horizon = four.encode(cur), four.encode(goal), four.config.horizon
     cost_fn = four.planning_cost(z0[:, None], z0.new_zeros(3, 0, 4), zg, horizon)
@@ -464,6 +464,42 @@ def test_gradient_starts_refine_each_elite_on_its_own_and_execute_the_lowest():
         np.testing.assert_allclose(plan[b].numpy(), alone[int(pick[b])][0][b].numpy(), atol=1e-4)
     with pytest.raises(ValueError, match=r"policy.cem_grad_starts=5: expected 1..cem_elites=4"):
         tiny_config(**search, cem_grad_starts=5)
+
+
+def test_robust_gradient_steps_choose_by_the_smoothed_cost_and_report_the_plain_one():
+    """cem_grad_noise: the steps descend, and the plan is chosen by, the mean cost over fixed perturbations
+    of the grips (never above that of CEM's plan); final_cost is the executed plan's own cost; the same
+    plan again and under inference mode; at a vanishing noise the smoothed cost is the plain one."""
+    torch.manual_seed(0)
+    search = dict(seed=3, plan_bf16=False, cem_iterations=3, cem_grad_steps=10, cem_grad_lr=0.05)
+    plain = DeformWMPolicy(tiny_config(**search)).eval()
+    for dyn in plain.members:
+        torch.nn.init.normal_(dyn.head.weight, std=0.2)
+    robust = DeformWMPolicy(tiny_config(**search, cem_grad_noise=0.2, cem_grad_draws=3)).eval()
+    robust.load_state_dict(plain.state_dict())
+    cur, goal = torch.rand(3, 3, 224, 224), torch.rand(3, 3, 224, 224)
+    (pa, ia), (pb, ib) = plain.plan(cur, goal), robust.plan(cur, goal)
+    np.testing.assert_allclose(ia["cem_costs"], ib["cem_costs"], rtol=1e-5)  # one search before the descent
+    assert not np.allclose(pa, pb)
+    cost = robust.latent_cost(robust.rollout(cur, pb)[:, -1], robust.encode(goal)).numpy()
+    np.testing.assert_allclose(ib["final_cost"], cost, rtol=1e-4, atol=1e-7)
+
+    z0, zg, horizon = robust.encode(cur), robust.encode(goal), robust.config.horizon
+    cost_fn = robust.planning_cost(z0[:, None], z0.new_zeros(3, 0, 4), zg, horizon)
+    with torch.no_grad():
+        res = robust.run_cem(cost_fn, 3, horizon)
+        smoothed = robust.robust_cost(cost_fn, res.best_actions[:, None].shape)
+        chosen = robust.normalize_actions(torch.as_tensor(pb))[:, None]
+        assert (smoothed(chosen) <= smoothed(res.best_actions[:, None]) * (1 + 1e-5)).all()
+        assert (smoothed(chosen) < 0.99 * smoothed(res.best_actions[:, None])).any()
+        robust.config.cem_grad_noise = 1e-6
+        tiny = robust.robust_cost(cost_fn, chosen.shape)(chosen)
+        robust.config.cem_grad_noise = 0.2
+        np.testing.assert_allclose(tiny.numpy(), cost_fn(chosen).numpy(), rtol=1e-4)
+    assert_same_plan_under_inference_mode(robust, cur, goal, pb)
+    for kw in ({"cem_grad_noise": -0.1}, {"cem_grad_noise": float("nan")}, {"cem_grad_draws": 0}):
+        with pytest.raises(ValueError, match=r"policy.cem_grad_noise=.*policy.cem_grad_draws=.*expected a finite"):
+            tiny_config(**kw)
 
 
 def _untrained_pair(seed_b: int):

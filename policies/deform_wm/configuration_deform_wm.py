@@ -166,6 +166,12 @@ class DeformWMConfig(PreTrainedConfig):
     # How many of CEM's plans the steps refine, each on its own (CEM-GD: its plan and the next best
     # elites of its last iteration, at most cem_elites); the lowest-cost result is executed. 1: CEM's plan.
     cem_grad_starts: int = 1
+    # Robust gradient steps: the steps descend, and the plan is chosen by, the mean cost over
+    # cem_grad_draws fixed Gaussian perturbations of this std (normalised units, the box is [-1, 1]),
+    # so a grip sequence wins only if its neighbours also land near the goal (a narrow minimum of
+    # the cost is where the model's error is likelier than the physics). 0: the plain cost.
+    cem_grad_noise: float = 0.0
+    cem_grad_draws: int = 4
     cem_disagreement_weight: float = 0.0  # ensemble_size > 1 only
     cem_uncertainty_weight: float = 0.0  # uncertainty_head only: weight of the predicted variance in the cost
     # CEM first scores the training episodes' own horizon-grip sequences (and the warm start) and
@@ -234,6 +240,9 @@ class DeformWMConfig(PreTrainedConfig):
         if self.cem_grad_steps < 0 or not self.cem_grad_lr > 0:
             raise ValueError(f"policy.cem_grad_steps={self.cem_grad_steps}, policy.cem_grad_lr={self.cem_grad_lr}: "
                              f"expected steps >= 0 and lr > 0")
+        if not (0 <= self.cem_grad_noise < float("inf")) or self.cem_grad_draws < 1:
+            raise ValueError(f"policy.cem_grad_noise={self.cem_grad_noise}, policy.cem_grad_draws="
+                             f"{self.cem_grad_draws}: expected a finite noise >= 0 and draws >= 1")
         if not 1 <= self.cem_grad_starts <= self.cem_elites:
             raise ValueError(f"policy.cem_grad_starts={self.cem_grad_starts}: expected 1..cem_elites={self.cem_elites} "
                              "(CEM's plan and the next best of its last elites)")

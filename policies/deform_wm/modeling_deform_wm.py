@@ -535,29 +535,49 @@ class DeformWMPolicy(PreTrainedPolicy):
     def refine_by_gradient(self, cost_fn, plans: Tensor, costs: Tensor) -> tuple[Tensor, Tensor]:
         """cem_grad_steps of Adam on normalised plans (B, S, T, A), each of the S starts on its own, down
         cost_fn's gradient, clipped to the action box -> per problem the lowest-cost plan seen over all
-        starts and steps, the given ones included (B, T, A), and its cost (B,)."""
-        best, best_cost = plans.clone(), costs.clone().float()
+        starts and steps, the given ones included (B, T, A), and its cost (B,). With cem_grad_noise the
+        steps and the choice follow the smoothed cost (robust_cost); the cost returned is cost_fn's."""
+        cfg = self.config
+        objective = self.robust_cost(cost_fn, plans.shape) if cfg.cem_grad_noise else cost_fn
+        known = not cfg.cem_grad_noise  # the given costs are cost_fn's, not the smoothed ones
+        best = plans.clone()
+        best_cost = costs.clone().float() if known else torch.full_like(costs, float("inf"), dtype=torch.float32)
 
         def keep(c: Tensor) -> None:
             better = c < best_cost
             best[better], best_cost[better] = x.detach()[better], c[better]
 
         x = plans.detach().clone().requires_grad_(True)
-        opt = torch.optim.Adam([x], lr=self.config.cem_grad_lr)
-        for step in range(self.config.cem_grad_steps):
+        opt = torch.optim.Adam([x], lr=cfg.cem_grad_lr)
+        for step in range(cfg.cem_grad_steps):
             with torch.enable_grad():
-                c = cost_fn(x).float()
+                c = objective(x).float()
                 (x.grad,) = torch.autograd.grad(c.sum(), x)  # the actions' gradient only: none into the weights
-            if step:  # step 0 scores the given plans again, whose costs are known
+            if step or not known:  # step 0 scores the given plans again, whose costs are known
                 keep(c.detach())
             opt.step()
             with torch.no_grad():
                 x.clamp_(-1.0, 1.0)
         with torch.no_grad():
-            keep(cost_fn(x).float())
-        pick = best_cost.argmin(dim=1)
-        rows = torch.arange(best.shape[0], device=best.device)
-        return best[rows, pick], best_cost[rows, pick]
+            keep(objective(x).float())
+            pick = best_cost.argmin(dim=1)
+            rows = torch.arange(best.shape[0], device=best.device)
+            plan, cost = best[rows, pick], best_cost[rows, pick]
+            return plan, cost if known else cost_fn(plan[:, None]).float()[:, 0]
+
+    def robust_cost(self, cost_fn, shape: torch.Size):
+        """cost_fn smoothed for plans of ``shape`` (B, S, T, A): the mean cost over cem_grad_draws Gaussian
+        perturbations of std cem_grad_noise, clipped to the box, drawn once (from the policy's seed) so
+        that every step and start of a problem is scored on the same ones."""
+        cfg = self.config
+        gen = torch.Generator(device=self.device).manual_seed(cfg.seed if cfg.seed is not None else 0)
+        b, s, draws = shape[0], shape[1], cfg.cem_grad_draws
+        eps = cfg.cem_grad_noise * torch.randn((b, 1, draws, *shape[2:]), generator=gen, device=self.device)
+
+        def smoothed(x: Tensor) -> Tensor:  # (B, S, T, A) -> (B, S)
+            return cost_fn((x[:, :, None] + eps).clamp(-1.0, 1.0).flatten(1, 2)).reshape(b, s, draws).mean(-1)
+
+        return smoothed
 
     def gradient_starts(self, res) -> tuple[Tensor, Tensor]:
         """CEM's plan and the next cem_grad_starts - 1 of its last elites: (B, S, T, A), (B, S)."""
