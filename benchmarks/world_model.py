@@ -81,9 +81,9 @@ def train_step_time(bf16: bool | None, reps: int) -> float:
 
 
 def plan_time(bf16: bool | None, micro: int, iterations: int, goals: int = 1, kv_cache: bool = False,
-              grad_steps: int = 0, grad_starts: int = 1) -> tuple[float, float]:
+              grad_steps: int = 0, grad_starts: int = 1, **overrides) -> tuple[float, float]:
     policy = make_policy(plan_bf16=bf16, plan_microbatch=micro, cem_iterations=iterations, horizon=3, seed=0,
-                         plan_kv_cache=kv_cache, cem_grad_steps=grad_steps, cem_grad_starts=grad_starts)
+                         plan_kv_cache=kv_cache, cem_grad_steps=grad_steps, cem_grad_starts=grad_starts, **overrides)
     cur, goal = torch.rand(goals, 3, 224, 224), torch.rand(goals, 3, 224, 224)
     policy.config.cem_iterations, policy.config.cem_grad_steps = 1, min(grad_steps, 1)
     policy.plan(cur[:1], goal[:1])  # warm-up (one-time allocations)
@@ -187,6 +187,11 @@ def grad_steps_comparison(cfg: DeformWMConfig, precision: str, goals: int) -> No
     t, _ = plan_time(None, cfg.plan_microbatch, iters, goals=goals, kv_cache=True, grad_steps=20, grad_starts=starts)
     print(f"  {precision}, {goals} goals: + 20 gradient steps from {starts} starts (cem_grad_starts) {t:5.1f} s -> "
           f"{t / base:.2f}x", flush=True)
+    draws = 4
+    t, _ = plan_time(None, cfg.plan_microbatch, iters, goals=goals, kv_cache=True, grad_steps=20, cem_grad_noise=0.03,
+                     cem_grad_draws=draws)
+    print(f"  {precision}, {goals} goals: + 20 robust gradient steps over {draws} perturbations (cem_grad_noise) "
+          f"{t:5.1f} s -> {t / base:.2f}x", flush=True)
     double, _ = plan_time(None, cfg.plan_microbatch, 2 * iters, goals=goals, kv_cache=True)
     print(f"  {precision}, {goals} goals: CEM {cfg.cem_samples} x {2 * iters} {double:5.1f} s -> {double / base:.2f}x",
           flush=True)
