@@ -38,7 +38,7 @@
 # elites kept (session 22); d4px196st1500keep4 elite reuse on the 1,500-step models (session 29); and without
 # gradient steps on CEM's plan (--policy.cem_grad_steps=0, the default before 2026-12-22; the gd rows, session 34);
 # the steps from 4 starts (gd20s4) and the gd0 / gd20 pairs on 15 + 15 fresh goals (fresh_*, session 35); the
-# robust steps (gd20n03: --plan.grad_noise=0.03, 4 draws; sessions 36 and 40).
+# robust steps (gd20n03, gd20n10: --plan.grad_noise=0.03 / 0.1, 4 draws; sessions 36 and 40).
 # ~4 h of one core per configuration on this 2-core CPU. Results: $OUT/quality.md
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -208,9 +208,11 @@ done
 evaluate d4px196 d4px196p50keep4gd40_prior $P50 --plan.keep_elites=4 --plan.grad_steps=40 --plan.grad_lr=0.02 \
   --plan.label=prior50keep4gd40
 # robust gradient steps (--plan.grad_noise: descend and choose by the mean cost over 4 fixed perturbations of the
-# grips, std 0.03), against the plain steps (d4px196p50keep4gd20_prior); sessions 36 and 40
+# grips, std 0.03 / 0.1), against the plain steps (d4px196p50keep4gd20_prior); sessions 36 and 40
 evaluate d4px196 d4px196p50keep4gd20n03_prior $P50 --plan.keep_elites=4 --plan.grad_steps=20 --plan.grad_lr=0.02 \
   --plan.grad_noise=0.03 --plan.grad_draws=4 --plan.label=prior50keep4gd20n03
+evaluate d4px196 d4px196p50keep4gd20n10_prior $P50 --plan.keep_elites=4 --plan.grad_steps=20 --plan.grad_lr=0.02 \
+  --plan.grad_noise=0.1 --plan.grad_draws=4 --plan.label=prior50keep4gd20n10
 evaluate d4ms d4ms_prior $P50 --plan.label=ms_prior50  # against d4px196p50_prior
 evaluate d4w384 d4w384_prior $P50 --plan.label=prior50  # against d4px196p50_prior (the same 750 steps)
 evaluate d4w384st1500 d4w384st1500_prior $P50 --plan.label=prior50  # against d4w384_prior and d4px196st1500_prior
@@ -293,4 +295,4 @@ $BIN/python -m eval.quality "$OUT"/eval_baselines/*/results.json \
   "$OUT"/eval_d500d4px196st2450{keep4gd20,keep4gd20s4,gd20,keep4gd20own}_prior/*/results.json | tee "$OUT/quality_grad_starts.md"
 $BIN/python -m eval.quality "$F"/*/results.json "$OUT"/fresh_*/*/results.json | tee "$OUT/quality_fresh.md"  # session 35
 $BIN/python -m eval.quality "$OUT"/eval_baselines/*/results.json \
-  "$OUT"/eval_d4px196p50keep4gd20{,n03}_prior/*/results.json | tee "$OUT/quality_robust_steps.md"  # sessions 36, 40
+  "$OUT"/eval_d4px196p50keep4gd20{,n03,n10}_prior/*/results.json | tee "$OUT/quality_robust_steps.md"  # sessions 36, 40
