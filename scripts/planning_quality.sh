@@ -38,7 +38,8 @@
 # elites kept (session 22); d4px196st1500keep4 elite reuse on the 1,500-step models (session 29); and without
 # gradient steps on CEM's plan (--policy.cem_grad_steps=0, the default before 2026-12-22; the gd rows, session 34);
 # the steps from 4 starts (gd20s4) and the gd0 / gd20 pairs on 15 + 15 fresh goals (fresh_*, session 35); the
-# robust steps (gd20n03, gd20n10: --plan.grad_noise=0.03 / 0.1, 4 draws; sessions 36 and 40).
+# robust steps (gd20n03, gd20n10: --plan.grad_noise=0.03 / 0.1, 4 draws; sessions 36 and 40); MPC on top of the
+# steps (gd20mpc: --mpc=true, replan after every grip over the remaining ones; session 42).
 # ~4 h of one core per configuration on this 2-core CPU. Results: $OUT/quality.md
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -213,6 +214,8 @@ evaluate d4px196 d4px196p50keep4gd20n03_prior $P50 --plan.keep_elites=4 --plan.g
   --plan.grad_noise=0.03 --plan.grad_draws=4 --plan.label=prior50keep4gd20n03
 evaluate d4px196 d4px196p50keep4gd20n10_prior $P50 --plan.keep_elites=4 --plan.grad_steps=20 --plan.grad_lr=0.02 \
   --plan.grad_noise=0.1 --plan.grad_draws=4 --plan.label=prior50keep4gd20n10
+evaluate d4px196 d4px196p50keep4gd20mpc_prior $P50 --plan.keep_elites=4 --plan.grad_steps=20 --plan.grad_lr=0.02 \
+  --mpc=true --plan.label=prior50keep4gd20_mpc  # MPC on top of the steps: against d4px196p50keep4gd20_prior; session 42
 evaluate d4ms d4ms_prior $P50 --plan.label=ms_prior50  # against d4px196p50_prior
 evaluate d4w384 d4w384_prior $P50 --plan.label=prior50  # against d4px196p50_prior (the same 750 steps)
 evaluate d4w384st1500 d4w384st1500_prior $P50 --plan.label=prior50  # against d4w384_prior and d4px196st1500_prior
@@ -296,3 +299,5 @@ $BIN/python -m eval.quality "$OUT"/eval_baselines/*/results.json \
 $BIN/python -m eval.quality "$F"/*/results.json "$OUT"/fresh_*/*/results.json | tee "$OUT/quality_fresh.md"  # session 35
 $BIN/python -m eval.quality "$OUT"/eval_baselines/*/results.json \
   "$OUT"/eval_d4px196p50keep4gd20{,n03,n10}_prior/*/results.json | tee "$OUT/quality_robust_steps.md"  # sessions 36, 40
+$BIN/python -m eval.quality "$OUT"/eval_baselines/*/results.json \
+  "$OUT"/eval_d4px196p50keep4gd20{,mpc}_prior/*/results.json | tee "$OUT/quality_mpc_steps.md"  # session 42
