@@ -85,6 +85,11 @@ evaluate() {  # evaluate NAME [TAG FLAGS...]: the 3 seeds on both suites, on the
   $BIN/deform-eval --policy.path="$OUT/train/${name}_s0,$OUT/train/${name}_s1,$OUT/train/${name}_s2" --goals.suite=both \
     --goals.path="$OUT/eval_baselines" --baselines=false --update_cards=false --output_dir="$OUT/eval_$tag" "${@:3}"
 }
+evaluate_ood() {  # evaluate_ood NAME TAG FLAGS...: the 3 seeds on the ood suite only, on the baselines' goals
+  [ -f "$OUT/eval_$2/ood/results.json" ] && return
+  $BIN/deform-eval --policy.path="$OUT/train/${1}_s0,$OUT/train/${1}_s1,$OUT/train/${1}_s2" --goals.suite=ood \
+    --goals.path="$OUT/eval_baselines/ood/goals" --baselines=false --update_cards=false --output_dir="$OUT/eval_$2/ood" "${@:3}"
+}
 [ -f "$OUT/eval_baselines/ood/results.json" ] || $BIN/deform-eval --goals.suite=both --random.draws=2 \
   --output_dir="$OUT/eval_baselines" $SIM
 for s in 0 1 2; do
@@ -216,16 +221,17 @@ evaluate d4px196 d4px196p50keep4gd20n10_prior $P50 --plan.keep_elites=4 --plan.g
   --plan.grad_noise=0.1 --plan.grad_draws=4 --plan.label=prior50keep4gd20n10
 evaluate d4px196 d4px196p50keep4gd20mpc_prior $P50 --plan.keep_elites=4 --plan.grad_steps=20 --plan.grad_lr=0.02 \
   --mpc=true --plan.label=prior50keep4gd20_mpc  # MPC on top of the steps: against d4px196p50keep4gd20_prior; session 42
+for mpc in false true; do  # the same without the steps, ood only: is MPC's ood loss the shrinking horizon? session 42
+  evaluate_ood d4px196 d4px196p50keep4gd0mpc${mpc}_prior $P50 --plan.keep_elites=4 --plan.grad_steps=0 --mpc=$mpc \
+    --plan.label=prior50keep4gd0mpc$mpc
+done
 evaluate d4ms d4ms_prior $P50 --plan.label=ms_prior50  # against d4px196p50_prior
 evaluate d4w384 d4w384_prior $P50 --plan.label=prior50  # against d4px196p50_prior (the same 750 steps)
 evaluate d4w384st1500 d4w384st1500_prior $P50 --plan.label=prior50  # against d4w384_prior and d4px196st1500_prior
 for name in d210px196 d500px196; do  # no search: execute the training window the model ranks best
   evaluate $name ${name}_retrieval --plan.prior=true --plan.iterations=0 --plan.label=retrieval
 done
-[ -f "$OUT/eval_g6px196_h6/ood/results.json" ] || $BIN/deform-eval \
-  --policy.path="$OUT/train/g6px196_s0,$OUT/train/g6px196_s1,$OUT/train/g6px196_s2" --goals.suite=ood \
-  --goals.path="$OUT/eval_baselines/ood/goals" --baselines=false --update_cards=false \
-  --output_dir="$OUT/eval_g6px196_h6/ood" --plan.prior=true --plan.horizon=6 --plan.label=h6  # 6 grips toward 4-6-grip goals
+evaluate_ood g6px196 g6px196_h6 --plan.prior=true --plan.horizon=6 --plan.label=h6  # 6 grips toward 4-6-grip goals
 # which cost ranks the training data's shapes like the Chamfer distance (no planning; minutes)
 $BIN/python benchmarks/latent_cost_alignment.py "$OUT/data60" "$OUT/eval_baselines/in_horizon/goals" \
   "$OUT/eval_baselines/ood/goals" --checkpoint "$OUT/train/px196_s0" --checkpoint "$OUT/train/base_s0" \
@@ -300,4 +306,5 @@ $BIN/python -m eval.quality "$F"/*/results.json "$OUT"/fresh_*/*/results.json | 
 $BIN/python -m eval.quality "$OUT"/eval_baselines/*/results.json \
   "$OUT"/eval_d4px196p50keep4gd20{,n03,n10}_prior/*/results.json | tee "$OUT/quality_robust_steps.md"  # sessions 36, 40
 $BIN/python -m eval.quality "$OUT"/eval_baselines/*/results.json \
-  "$OUT"/eval_d4px196p50keep4gd20{,mpc}_prior/*/results.json | tee "$OUT/quality_mpc_steps.md"  # session 42
+  "$OUT"/eval_d4px196p50keep4gd20{,mpc}_prior/*/results.json "$OUT"/eval_d4px196p50keep4gd0mpc{false,true}_prior/*/results.json \
+  | tee "$OUT/quality_mpc_steps.md"  # session 42
