@@ -145,6 +145,12 @@ class EvalConfig:
     random: RandomArgs = field(default_factory=RandomArgs)
     oracle: OracleArgs = field(default_factory=OracleArgs)  # CEM on the true simulator (expensive, opt-in)
     mpc: bool = False
+    # With --mpc: each replan also sees the frames observed and grips executed so far (the last
+    # n_history, as the model was trained and as select_action plans), not only the current image.
+    mpc_history: bool = False
+    # With --mpc: each replan starts CEM from the previous plan's remaining grips (and, with the prior,
+    # scores them), so a replan cannot lose a plan it already had, by the model's cost.
+    mpc_warm_start: bool = False
     baselines: bool = True
     # Only what is given: the checkpoint's simulator is the base (eval/settings.py).
     sim: SimOverrides = field(default_factory=SimOverrides)
@@ -168,6 +174,8 @@ class RunSettings:
     mpc: bool
     random_draws: int
     grip_cfg: object
+    mpc_history: bool = False
+    mpc_warm_start: bool = False
     progress: Callable[[], None] = lambda: None  # called once per goal and method
 
 
@@ -428,6 +436,10 @@ def resolve(args: EvalConfig) -> Resolved:
     ckpts = [resolve_checkpoint(p) for p in split_policy_paths(args)]
     if not ckpts and not args.baselines:
         raise ValueError("nothing to evaluate: give --policy.path or leave --baselines=true")
+    for flag in ("mpc_history", "mpc_warm_start"):
+        if getattr(args, flag) and not args.mpc:
+            raise ValueError(f"--{flag}=true changes MPC's replans, but --mpc=false (open loop plans once): "
+                             f"pass --mpc=true as well, or drop --{flag}")
     if not ckpts:
         log.warning("no --policy.path given: evaluating the baselines only (noop, random, replay)")
     check_output_dir(out_dir, args.overwrite, args.goals.path is not None)
@@ -450,7 +462,7 @@ def resolve(args: EvalConfig) -> Resolved:
             raise ValueError(f"{c}: the policy was trained on {size}px images ({p.config.image_key}), but the "
                              f"evaluation renders {settings.render.out_size}px (render.out_size): they must match")
     horizon = args.plan.horizon or (policies[0].config.horizon if policies else DEFAULT_HORIZON)
-    run = RunSettings(horizon, args.mpc, args.random.draws, settings.grip)
+    run = RunSettings(horizon, args.mpc, args.random.draws, settings.grip, args.mpc_history, args.mpc_warm_start)
     spec = args.goals.resolved(horizon)
     if goal_set is not None and spec["suite"] is not None:
         for key in ("min_grips", "max_grips", "seed_base"):
@@ -536,13 +548,20 @@ def plan_open_loop(policy, name, goal_set, executor, s: RunSettings) -> list[Goa
 
 def plan_mpc(policy, name, goal_set, executor, s: RunSettings) -> list[GoalRun]:
     """Per goal, replan after every grip over the remaining grips (the horizon shrinks, so every
-    method makes `horizon` grips)."""
+    method makes `horizon` grips); with s.mpc_history from the frames and grips so far, with
+    s.mpc_warm_start from the previous plan's remaining grips."""
     runs = []
     for g in goal_set.goals:
         ro = executor.start()
-        run = GoalRun(ro, 0.0)
+        run, acts = GoalRun(ro, 0.0), None
         for j in range(s.horizon):
-            acts, info = policy.plan(ro.final_image[None], g.image_224[None], s.horizon - j)
+            replan = {}
+            if s.mpc_history and ro.grips:  # the frames before the current one, the grip after each
+                replan["history_images"] = np.stack([ro.start_image] + [gr.image for gr in ro.grips[:-1]])[None]
+                replan["history_actions"] = np.stack([gr.action for gr in ro.grips]).astype(np.float32)[None]
+            if s.mpc_warm_start and acts is not None:
+                replan["init_actions"] = acts[:, 1:]
+            acts, info = policy.plan(ro.final_image[None], g.image_224[None], s.horizon - j, **replan)
             run.plan_time_s += info["plan_time_s"]
             run.final_latent_cost = float(info["final_cost"][0])
             run.plans.append((j + 1, info["cem_costs"][0]))
@@ -741,6 +760,7 @@ def run(args: EvalConfig) -> dict:
 
     results = {
         "config": {"policy_paths": [str(c) for c in r.ckpts], "mpc": args.mpc, "horizon": r.run.horizon,
+                   **({"mpc_history": args.mpc_history, "mpc_warm_start": args.mpc_warm_start} if args.mpc else {}),
                    "random_draws": args.random.draws, "image_size": st.render.out_size,
                    "plan_seed": args.plan.seed, "settings_source": st.source,
                    "sim": plain_dict(st.sim), "grip": plain_dict(st.grip), "render": plain_dict(st.render)},

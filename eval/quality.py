@@ -67,10 +67,10 @@ _NOT_SETTINGS = {"mean", "std", "per_goal", "scenes"}  # numbers, and what chang
 
 def method_settings(results: dict, m: dict) -> dict:
     """What decides a method's results besides the goals: results.json's description of it, and for a
-    planner the run's MPC flag and plan seed."""
+    planner the run's MPC flags and plan seed."""
     settings = {k: v for k, v in m.items() if k not in _NOT_SETTINGS}
     if m.get("kind") in ("policy", "joint"):
-        settings |= {k: v for k, v in results.get("config", {}).items() if k in ("mpc", "plan_seed")}
+        settings |= {k: v for k, v in results.get("config", {}).items() if k in ("mpc", "mpc_history", "mpc_warm_start", "plan_seed")}
     return settings
 
 

@@ -65,6 +65,14 @@ def results_table(results: dict) -> str:
     return "\n".join(lines)
 
 
+def mpc_words(cfg: dict) -> str:
+    if not cfg["mpc"]:
+        return "open loop"
+    extras = [w for k, w in (("mpc_history", "the frames and grips so far"),
+                             ("mpc_warm_start", "the previous plan's remaining grips")) if cfg.get(k)]
+    return "MPC (replan after every grip" + (f", from {' and '.join(extras)}" if extras else "") + ")"
+
+
 def results_markdown(results: dict) -> str:
     cfg = results["config"]
     gs = results["goal_set"]
@@ -72,7 +80,7 @@ def results_markdown(results: dict) -> str:
     return f"""# Goal-reaching evaluation
 
 {len(gs['seeds'])} goals (seeds {gs['seeds'][0]}..{gs['seeds'][-1]}, {gs['min_grips']}-{gs['max_grips']} grips each,
-{gs['n_particles']} particles), {'MPC (replan after every grip)' if cfg['mpc'] else 'open loop'};
+{gs['n_particles']} particles), {mpc_words(cfg)};
 mean ± population std over goals. Random: mean of {cfg['random_draws']} draws per goal from the training distribution.
 Replay executes the goal's own grips (about 0 when the simulator is deterministic).
 

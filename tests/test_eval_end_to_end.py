@@ -110,6 +110,21 @@ def test_mpc(artefacts):
     assert {"/deform_wm_learned_/goal_0/plan/grip_1/cem_cost", "/deform_wm_learned_/goal_0/plan/grip_2/cem_cost"} <= paths
 
 
+def test_mpc_with_the_history_and_the_previous_plan(artefacts, tmp_path):
+    base, goals, ckpt = artefacts
+    flags = [f"--policy.path={ckpt}", f"--goals.path={goals}", "--baselines=false", "--plan.horizon=2",
+             "--update_cards=false", "--mpc_history=true", "--mpc_warm_start=true"]
+    with pytest.raises(ValueError, match=r"--mpc_history=true changes MPC's replans, but --mpc=false"):
+        main(flags + [f"--output_dir={tmp_path / 'o'}"])
+    assert not (tmp_path / "o").exists()
+    out = base / "mpc_history"
+    r = main(flags + [f"--output_dir={out}", "--mpc=true"])
+    assert r["config"] | {"mpc": True, "mpc_history": True, "mpc_warm_start": True} == r["config"]
+    assert all(len(g["actions"]) == 2 for g in r["methods"]["deform_wm[learned]"]["per_goal"])
+    assert "MPC (replan after every grip, from the frames and grips so far and the previous plan's" in (
+        out / "results.md").read_text()
+
+
 def test_method_names_for_several_checkpoints():
     from types import SimpleNamespace
 

@@ -110,7 +110,7 @@ def test_results_that_do_not_pair_are_refused_by_name(tmp_path):
             quality_main(list(paths))
         return out.getvalue()
 
-    a = write("a", [0.02, 0.03])
+    a = write("a", [0.02, 0.03], config={"mpc_history": False})
     assert table(a, a) == table(a)  # the same results twice: nothing to tell apart
     older = tmp_path / "older.json"  # a file from before the plan seed and the physics were recorded
     data = json.loads(Path(a).read_text())
@@ -122,6 +122,7 @@ def test_results_that_do_not_pair_are_refused_by_name(tmp_path):
 
     refusals = {write("b", [0.01, 0.03], iterations=40): ("iterations: 20 vs 40", "--plan.label=NAME"),
                 write("c", [0.02, 0.03], config={"mpc": True}): ("mpc: False vs True",),
+                write("c2", [0.02, 0.03], config={"mpc_history": True}): ("mpc_history: False vs True",),
                 write("d", [0.02, 0.025]): ("goal seed 3000001", "0.030000", "0.025000"),
                 write("e", [0.02, 0.03], config={"sim": {"n_particles": 10000}}): ("sim.n_particles: 3000 vs 10000",
                                                                                    "different physics")}

@@ -559,3 +559,42 @@ def test_joint_plan_refuses_members_of_other_action_ranges():
     b.action_high.mul_(2)
     with pytest.raises(ValueError, match="policy 1 has action_high=.*one dataset's action range"):
         plan_jointly([a, b], cur, cur)
+
+
+def test_replans_see_the_frames_and_grips_so_far_and_start_from_the_given_grips():
+    """deform-eval's --mpc_history / --mpc_warm_start: plan() rolls out from the last n_history frames
+    observed with the grips between them (as the model was trained), and init_actions is CEM's start."""
+    from policies.deform_wm.joint_plan import plan_jointly
+
+    pol, _ = _untrained_pair(1)
+    rng = np.random.default_rng(3)
+    cur, goal = (rng.integers(0, 255, size=(2, 224, 224, 3), dtype=np.uint8) for _ in range(2))
+    past = rng.integers(0, 255, size=(2, 3, 224, 224, 3), dtype=np.uint8)  # one frame more than the model sees
+    low, high = pol.action_low.numpy(), pol.action_high.numpy()
+    grips = (low + (high - low) * rng.random((2, 3, 4))).astype(np.float32)
+    actions, info = pol.plan(cur, goal, 1, history_images=past, history_actions=grips)
+    seen = np.concatenate([past[:, 1:], cur[:, None]], axis=1)  # n_history = 3 frames, the current one last
+    z_hist = pol.encode(seen.reshape(-1, 224, 224, 3)).reshape(2, 3, *pol.encode(cur).shape[1:])
+    z_goal = pol.encode(goal)
+    cost = pol.latent_cost(pol.rollout(z_hist, actions, history_actions=grips[:, 1:])[:, -1], z_goal).numpy()
+    np.testing.assert_allclose(info["final_cost"], cost, rtol=1e-4)
+    alone = pol.latent_cost(pol.rollout(cur, actions)[:, -1], z_goal).numpy()
+    assert np.abs(alone / cost - 1).min() > 1e-3  # the history changes the prediction of the same grips
+    again, _ = pol.plan(cur, goal, 1, history_images=past[:, 1:], history_actions=grips[:, 1:])
+    np.testing.assert_array_equal(again, actions)  # frames beyond n_history are not seen
+    twin = DeformWMPolicy(tiny_config(seed=3, plan_bf16=False)).eval()
+    twin.load_state_dict(pol.state_dict())
+    pol.config.cem_grad_steps = twin.config.cem_grad_steps = 0  # CEM ranks alike on the relative cost
+    single, _ = pol.plan(cur, goal, 1, history_images=past, history_actions=grips)
+    joint, _ = plan_jointly([pol, twin], cur, goal, 1, history_images=past, history_actions=grips)
+    np.testing.assert_allclose(joint, single, atol=1e-6)
+
+    one = DeformWMPolicy(tiny_config(seed=3, cem_samples=1, cem_elites=1, cem_iterations=1, cem_grad_steps=0)).eval()
+    planned, _ = one.plan(cur, goal, 2, init_actions=grips[:, 1:])  # one sample, the mean: the given grips
+    np.testing.assert_allclose(planned, grips[:, 1:], rtol=0, atol=1e-6)
+    with pytest.raises(ValueError, match=r"init_actions of shape \(2, 3, 4\): expected \(2, 2, 4\)"):
+        one.plan(cur, goal, 2, init_actions=grips)
+    with pytest.raises(ValueError, match="history_images and history_actions go together"):
+        pol.plan(cur, goal, 1, history_images=past)
+    with pytest.raises(ValueError, match=r"history_actions of shape \(2, 2, 4\).*one grip after each frame"):
+        pol.plan(cur, goal, 1, history_images=past, history_actions=grips[:, 1:])

@@ -29,26 +29,28 @@ def check_members(policies) -> None:
 
 @torch.no_grad()
 @torch.inference_mode(False)  # the gradient steps need tensors autograd can save, whoever calls it
-def plan_jointly(policies, current_images, goal_images, horizon: int | None = None) -> tuple[np.ndarray, dict]:
-    """Like DeformWMPolicy.plan, for B problems at once; ``final_cost`` is the members' mean
-    relative cost of the plan."""
+def plan_jointly(policies, current_images, goal_images, horizon: int | None = None, *, history_images=None,
+                 history_actions=None, init_actions=None) -> tuple[np.ndarray, dict]:
+    """Like DeformWMPolicy.plan (the history and the warm start included), for B problems at once;
+    ``final_cost`` is the members' mean relative cost of the plan."""
     check_members(policies)
     t0 = time.perf_counter()
     lead = policies[0]
     horizon = horizon or lead.config.horizon
     members = []
     for p in policies:
-        z0, zg = p.encode(current_images), p.encode(goal_images)
-        if z0.shape[0] != zg.shape[0]:
-            raise ValueError(f"plan_jointly: {z0.shape[0]} current images but {zg.shape[0]} goal images")
-        start_cost = p.latent_cost(z0, zg).clamp_min(1e-12)  # (B,)
-        no_history = z0.new_zeros(z0.shape[0], 0, len(p.config.action_low))
-        members.append((p.planning_cost(z0[:, None], no_history, zg, horizon), start_cost))
+        z_hist, a_hist = p.latent_history(current_images, history_images, history_actions)
+        zg = p.encode(goal_images)
+        if z_hist.shape[0] != zg.shape[0]:
+            raise ValueError(f"plan_jointly: {z_hist.shape[0]} current images but {zg.shape[0]} goal images")
+        start_cost = p.latent_cost(z_hist[:, -1], zg).clamp_min(1e-12)  # (B,)
+        members.append((p.planning_cost(z_hist, a_hist, zg, horizon), start_cost))
 
     def cost_fn(candidates):
         return torch.stack([fn(candidates) / ref[:, None].to(candidates.device) for fn, ref in members]).mean(0)
 
-    res = lead.run_cem(cost_fn, members[0][1].shape[0], horizon)
+    b = members[0][1].shape[0]
+    res = lead.run_cem(cost_fn, b, horizon, lead.warm_start_mean(init_actions, b, horizon))
     plan, cost = res.best_actions, res.best_cost
     if lead.config.cem_grad_steps:  # down the gradient of every member's relative cost at once
         plan, cost = lead.refine_by_gradient(cost_fn, *lead.gradient_starts(res))
@@ -65,5 +67,5 @@ class JointPlanner:
         check_members(policies)
         self.policies, self.config, self.device = list(policies), policies[0].config, policies[0].device
 
-    def plan(self, current_images, goal_images, horizon: int | None = None) -> tuple[np.ndarray, dict]:
-        return plan_jointly(self.policies, current_images, goal_images, horizon)
+    def plan(self, current_images, goal_images, horizon: int | None = None, **replanning) -> tuple[np.ndarray, dict]:
+        return plan_jointly(self.policies, current_images, goal_images, horizon, **replanning)

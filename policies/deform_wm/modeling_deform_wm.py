@@ -16,6 +16,7 @@ batch axis is accepted too):
         # actions: float32 numpy (B, T, 4) in dataset units (x, y, z in m, r in rad)
         # info: "cem_costs" numpy (B, iterations) best-elite latent cost per CEM iteration,
         #       "final_cost" numpy (B,) latent cost of the returned plan, "plan_time_s" float
+        # keywords for a replan: history_images (B, k, ...), history_actions (B, k, 4), init_actions (B, T, 4)
     z = policy.encode(images)                       # (B, N, D) patch latents, no grad
     z_pred = policy.rollout(z_or_images, actions)   # (B, T, N, D); actions in dataset units
     policy.select_action(batch) -> (B, 4)           # batch: "observation.images.top" and
@@ -415,15 +416,16 @@ class DeformWMPolicy(PreTrainedPolicy):
 
     # ---- rollouts --------------------------------------------------------------------
     def _rollout_normalized(self, z_hist: Tensor, a_hist: Tensor, actions: Tensor, member: int = 0,
-                            with_logvar: bool = False):
+                            with_logvar: bool = False, history_kv: list | None = None):
         """z_hist (B, h, N, D) real frames, a_hist (B, h-1, A) grips applied from the first
         h-1 of them, actions (B, T, A) normalised grips from the last frame on -> (B, T, N, D)
         (with ``with_logvar``, also each step's predicted log-variances (B, T, N, D)).
-        Only real frames enter the transformer (padding would be invisible anyway)."""
+        Only real frames enter the transformer (padding would be invisible anyway).
+        ``history_kv``: history_kv()'s keys and values of these rows' first h-1 frames, if known."""
         n_hist = self.config.n_history
         dyn = self.members[member]
-        if self.config.plan_kv_cache and dyn.first_anchored and z_hist.shape[1] + actions.shape[1] - 1 <= n_hist:
-            return self._rollout_cached(dyn, z_hist, a_hist, actions, with_logvar)
+        if self.caches_rollout(dyn, z_hist.shape[1], actions.shape[1]):
+            return self._rollout_cached(dyn, z_hist, a_hist, actions, with_logvar, history_kv)
         zs, acts, preds, logvars = z_hist, a_hist, [], []
         for k in range(actions.shape[1]):
             acts = torch.cat([acts, actions[:, k : k + 1]], dim=1)
@@ -435,13 +437,23 @@ class DeformWMPolicy(PreTrainedPolicy):
             zs = torch.cat([zs, nxt[:, None]], dim=1)
         return (torch.stack(preds, dim=1), torch.stack(logvars, dim=1)) if with_logvar else torch.stack(preds, dim=1)
 
+    def caches_rollout(self, dyn: LatentDynamics, frames: int, horizon: int) -> bool:
+        return self.config.plan_kv_cache and dyn.first_anchored and frames + horizon - 1 <= self.config.n_history
+
+    def history_kv(self, dyn: LatentDynamics, z_hist: Tensor, a_hist: Tensor) -> list | None:
+        """Every layer's keys and values of the first h-1 history frames with the grips applied to them
+        (None for a history of one frame): what every candidate's cached rollout from z_hist shares."""
+        feats, past = self._dynamics_grip_features, None
+        for j in range(z_hist.shape[1] - 1):
+            _, past = dyn.step(z_hist[:, j : j + 1], a_hist[:, j : j + 1], past, feats(a_hist[:, j : j + 1]))
+        return past
+
     def _rollout_cached(self, dyn: LatentDynamics, z_hist: Tensor, a_hist: Tensor, actions: Tensor,
-                        with_logvar: bool = False):
+                        with_logvar: bool = False, history_kv: list | None = None):
         """_rollout_normalized computing each frame's tokens once (dynamics.step keeps the keys and values)."""
         feats = self._dynamics_grip_features
-        past, preds, logvars = None, [], []
-        for j in range(z_hist.shape[1] - 1):  # the history, with the grips that were applied
-            _, past = dyn.step(z_hist[:, j : j + 1], a_hist[:, j : j + 1], past, feats(a_hist[:, j : j + 1]))
+        past = history_kv if history_kv is not None else self.history_kv(dyn, z_hist, a_hist)
+        preds, logvars = [], []
         z = z_hist[:, -1:]
         for k in range(actions.shape[1]):
             out = dyn.step(z, actions[:, k : k + 1], past, feats(actions[:, k : k + 1]), with_logvar)
@@ -482,6 +494,11 @@ class DeformWMPolicy(PreTrainedPolicy):
         cfg = self.config
         b = z_hist.shape[0]
         micro = max(1, cfg.plan_microbatch)
+        known = [None] * cfg.ensemble_size  # a replan's history is the same for all of a problem's candidates
+        if z_hist.shape[1] > 1:
+            with autocast(self.device, cfg.plan_bf16, "plan_bf16"):
+                known = [self.history_kv(dyn, z_hist, a_hist) if self.caches_rollout(dyn, z_hist.shape[1], horizon)
+                         else None for dyn in self.members]
 
         def cost_fn(candidates: Tensor) -> Tensor:  # (B, S, T, A) -> (B, S)
             s = candidates.shape[1]
@@ -490,8 +507,9 @@ class DeformWMPolicy(PreTrainedPolicy):
             for lo in range(0, b * s, micro):  # goals x samples flattened into micro-batches
                 idx = torch.arange(lo, min(lo + micro, b * s), device=flat.device) // s
                 with autocast(self.device, cfg.plan_bf16, "plan_bf16"):
-                    outs = [self._rollout_normalized(z_hist[idx], a_hist[idx], flat[lo : lo + micro], m, uncertain)
-                            for m in range(cfg.ensemble_size)]
+                    outs = [self._rollout_normalized(z_hist[idx], a_hist[idx], flat[lo : lo + micro], m, uncertain,
+                                                     None if kv is None else [(k[idx], v[idx]) for k, v in kv])
+                            for m, kv in enumerate(known)]
                 preds = torch.stack([o[0] if uncertain else o for o in outs]).float()  # (K, m, T, N, D)
                 sq = self.latent_cost(preds, z_goal[idx, None]).mean(0)  # (m, T), the members' mean
                 cost = sq[:, -1] if cfg.cem_cost == "final" else sq.sum(1)
@@ -602,16 +620,57 @@ class DeformWMPolicy(PreTrainedPolicy):
         prior = self.normalize_actions(prior[:, prior.shape[1] - horizon:]).expand(b, -1, -1, -1)
         return prior if init_mean is None else torch.cat([prior, init_mean[:, None].to(prior)], dim=1)
 
+    def latent_history(self, current_images, history_images=None, history_actions=None) -> tuple[Tensor, Tensor]:
+        """(B, h, N, D) latents of the last n_history frames observed, the current one last, and the
+        (B, h-1, A) normalised grips applied between them; without a history, the current frame alone.
+        ``history_images``: (B, k, ...) the frames before the current one, oldest first (each as
+        ``encode`` takes images); ``history_actions``: (B, k, 4) in dataset units, the grip applied
+        after each of them (the last one led to the current frame)."""
+        z_now = self.encode(current_images)
+        b, n_act = z_now.shape[0], len(self.config.action_low)
+        if history_images is None and history_actions is None:
+            return z_now[:, None], z_now.new_zeros(b, 0, n_act)
+        if history_images is None or history_actions is None:
+            raise ValueError("plan: history_images and history_actions go together (the frames seen before the "
+                             "current one and the grips applied after each)")
+        acts = torch.as_tensor(history_actions, dtype=torch.float32, device=self.device)
+        if acts.ndim != 3 or acts.shape[2] != n_act or tuple(history_images.shape[:2]) != (b, acts.shape[1]):
+            raise ValueError(f"plan: history_images of shape {tuple(history_images.shape)} and history_actions of "
+                             f"shape {tuple(acts.shape)} for {b} current images: expected (B={b}, k, ...) images "
+                             f"and (B={b}, k, {n_act}) grips, one grip after each frame")
+        k = acts.shape[1]
+        keep = min(k, self.config.n_history - 1)  # the dynamics sees n_history frames, the current one included
+        if keep == 0:
+            return z_now[:, None], z_now.new_zeros(b, 0, n_act)
+        z_past = self.encode(history_images[:, k - keep:].reshape(b * keep, *history_images.shape[2:]))
+        z_hist = torch.cat([z_past.reshape(b, keep, *z_now.shape[1:]), z_now[:, None]], dim=1)
+        return z_hist, self.normalize_actions(acts[:, k - keep:])
+
+    def warm_start_mean(self, init_actions, b: int, horizon: int) -> Tensor | None:
+        """plan's ``init_actions`` (B, T, 4) in dataset units -> CEM's normalised starting mean (or None)."""
+        if init_actions is None:
+            return None
+        init = torch.as_tensor(init_actions, dtype=torch.float32, device=self.device)
+        if tuple(init.shape) != (b, horizon, len(self.config.action_low)):
+            raise ValueError(f"plan: init_actions of shape {tuple(init.shape)}: expected "
+                             f"({b}, {horizon}, {len(self.config.action_low)}) (B, horizon, A)")
+        return self.normalize_actions(init).clamp(-1.0, 1.0)
+
     @torch.no_grad()
-    def plan(self, current_images, goal_images, horizon: int | None = None) -> tuple[np.ndarray, dict]:
-        """Plan T grips from each current image toward its goal image (all B at once)."""
+    def plan(self, current_images, goal_images, horizon: int | None = None, *, history_images=None,
+             history_actions=None, init_actions=None) -> tuple[np.ndarray, dict]:
+        """Plan T grips from each current image toward its goal image (all B at once). Optional, for
+        replanning inside an episode: the frames observed and grips executed before the current image
+        (``latent_history``; the model then sees what it was trained with), and ``init_actions``
+        (B, T, 4) in dataset units, e.g. the previous plan's remaining grips: CEM's starting mean, and
+        one of the prior's proposals (so it is scored) when the prior is on."""
         t0 = time.perf_counter()
         horizon = horizon or self.config.horizon
-        z0, zg = self.encode(current_images), self.encode(goal_images)
-        if z0.shape[0] != zg.shape[0]:
-            raise ValueError(f"plan: {z0.shape[0]} current images but {zg.shape[0]} goal images")
-        plan, info = self._plan_latent(z0[:, None], z0.new_zeros(z0.shape[0], 0, len(self.config.action_low)),
-                                       zg, horizon, None)
+        z_hist, a_hist = self.latent_history(current_images, history_images, history_actions)
+        zg = self.encode(goal_images)
+        if z_hist.shape[0] != zg.shape[0]:
+            raise ValueError(f"plan: {z_hist.shape[0]} current images but {zg.shape[0]} goal images")
+        plan, info = self._plan_latent(z_hist, a_hist, zg, horizon, self.warm_start_mean(init_actions, zg.shape[0], horizon))
         actions = self.unnormalize_actions(plan).cpu().numpy().astype(np.float32)
         return actions, {"cem_costs": info["cem_costs"].cpu().numpy(), "final_cost": info["final_cost"].cpu().numpy(),
                          "plan_time_s": time.perf_counter() - t0}
