@@ -81,17 +81,24 @@ def train_step_time(bf16: bool | None, reps: int) -> float:
 
 
 def plan_time(bf16: bool | None, micro: int, iterations: int, goals: int = 1, kv_cache: bool = False,
-              grad_steps: int = 0, grad_starts: int = 1, **overrides) -> tuple[float, float]:
+              grad_steps: int = 0, grad_starts: int = 1, replan_after: int = 0, **overrides) -> tuple[float, float]:
+    """The fastest of REPEATS plans; ``replan_after`` = k > 0: MPC's replan of the 3 - k grips left
+    after k executed ones, from the k frames and grips before the current one (deform-eval --mpc_history)."""
     policy = make_policy(plan_bf16=bf16, plan_microbatch=micro, cem_iterations=iterations, horizon=3, seed=0,
                          plan_kv_cache=kv_cache, cem_grad_steps=grad_steps, cem_grad_starts=grad_starts, **overrides)
     cur, goal = torch.rand(goals, 3, 224, 224), torch.rand(goals, 3, 224, 224)
+    hist = {}
+    if replan_after:
+        hist = {"history_images": torch.rand(goals, replan_after, 3, 224, 224),
+                "history_actions": policy.unnormalize_actions(torch.zeros(goals, replan_after, 4))}
+    horizon = 3 - replan_after
     policy.config.cem_iterations, policy.config.cem_grad_steps = 1, min(grad_steps, 1)
     policy.plan(cur[:1], goal[:1])  # warm-up (one-time allocations)
     policy.config.cem_iterations, policy.config.cem_grad_steps = iterations, grad_steps
     best = float("inf")
     for _ in range(REPEATS):  # min over repeats: the box is shared, contention only adds time
         t = time.perf_counter()
-        policy.plan(cur, goal)
+        policy.plan(cur, goal, horizon, **hist)
         best = min(best, time.perf_counter() - t)
     return best, iterations
 
@@ -208,6 +215,14 @@ def kv_cache_comparison(cfg: DeformWMConfig, plan_flops: float, precision: str) 
         cached, _ = plan_time(None, micro, iters, kv_cache=True)
         print(f"  {precision}, micro-batch {micro:2d}: full recompute {base:5.1f} s, cached {cached:5.1f} s per plan "
               f"-> {cached / base:.2f}x the time (target <= 0.40x)", flush=True)
+    # MPC's replans from the history (--mpc_history): its frames' keys and values once per goal (history_kv)
+    for k in (1, 2):
+        full = S * iters * sum(dynamics_flops(cfg, k + j + 1) for j in range(T - k))
+        cached_flops = S * iters * sum(dynamics_flops(cfg, 1, key_frames=k + j + 1) for j in range(T - k))
+        base, _ = plan_time(None, 64, iters, replan_after=k)
+        cached, _ = plan_time(None, 64, iters, kv_cache=True, replan_after=k)
+        print(f"  {precision}, MPC's replan of {T - k} grip(s) from {k + 1} frames: full recompute {base:5.1f} s, "
+              f"cached {cached:5.1f} s -> {cached / base:.2f}x the time (FLOP ratio {cached_flops / full:.2f}x)", flush=True)
 
 
 if __name__ == "__main__":

@@ -39,7 +39,9 @@
 # gradient steps on CEM's plan (--policy.cem_grad_steps=0, the default before 2026-12-22; the gd rows, session 34);
 # the steps from 4 starts (gd20s4) and the gd0 / gd20 pairs on 15 + 15 fresh goals (fresh_*, session 35); the
 # robust steps (gd20n03, gd20n10: --plan.grad_noise=0.03 / 0.1, 4 draws; sessions 36 and 40); MPC on top of the
-# steps (gd20mpc: --mpc=true, replan after every grip over the remaining ones; session 42).
+# steps (gd20mpc: --mpc=true, replan after every grip over the remaining ones; session 42); MPC whose replans
+# also see the frames and grips so far (gd20mpch: --mpc_history=true) and start from the previous plan's
+# remaining grips too (gd20mpchw: --mpc_warm_start=true; session 43).
 # ~4 h of one core per configuration on this 2-core CPU. Results: $OUT/quality.md
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -221,6 +223,10 @@ evaluate d4px196 d4px196p50keep4gd20n10_prior $P50 --plan.keep_elites=4 --plan.g
   --plan.grad_noise=0.1 --plan.grad_draws=4 --plan.label=prior50keep4gd20n10
 evaluate d4px196 d4px196p50keep4gd20mpc_prior $P50 --plan.keep_elites=4 --plan.grad_steps=20 --plan.grad_lr=0.02 \
   --mpc=true --plan.label=prior50keep4gd20_mpc  # MPC on top of the steps: against d4px196p50keep4gd20_prior; session 42
+evaluate d4px196 d4px196p50keep4gd20mpch_prior $P50 --plan.keep_elites=4 --plan.grad_steps=20 --plan.grad_lr=0.02 \
+  --mpc=true --mpc_history=true --plan.label=prior50keep4gd20_mpch  # replans from the history; session 43
+evaluate d4px196 d4px196p50keep4gd20mpchw_prior $P50 --plan.keep_elites=4 --plan.grad_steps=20 --plan.grad_lr=0.02 \
+  --mpc=true --mpc_history=true --mpc_warm_start=true --plan.label=prior50keep4gd20_mpchw  # + warm start; session 43
 for mpc in false true; do  # the same without the steps, ood only: is MPC's ood loss the shrinking horizon? session 42
   evaluate_ood d4px196 d4px196p50keep4gd0mpc${mpc}_prior $P50 --plan.keep_elites=4 --plan.grad_steps=0 --mpc=$mpc \
     --plan.label=prior50keep4gd0mpc$mpc
@@ -308,3 +314,5 @@ $BIN/python -m eval.quality "$OUT"/eval_baselines/*/results.json \
 $BIN/python -m eval.quality "$OUT"/eval_baselines/*/results.json \
   "$OUT"/eval_d4px196p50keep4gd20{,mpc}_prior/*/results.json "$OUT"/eval_d4px196p50keep4gd0mpc{false,true}_prior/*/results.json \
   | tee "$OUT/quality_mpc_steps.md"  # session 42
+$BIN/python -m eval.quality "$OUT"/eval_baselines/*/results.json \
+  "$OUT"/eval_d4px196p50keep4gd20{,mpc,mpch,mpchw}_prior/*/results.json | tee "$OUT/quality_mpc_history.md"  # session 43
