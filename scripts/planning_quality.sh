@@ -227,6 +227,8 @@ evaluate d4px196 d4px196p50keep4gd20mpch_prior $P50 --plan.keep_elites=4 --plan.
   --mpc=true --mpc_history=true --plan.label=prior50keep4gd20_mpch  # replans from the history; session 43
 evaluate d4px196 d4px196p50keep4gd20mpchw_prior $P50 --plan.keep_elites=4 --plan.grad_steps=20 --plan.grad_lr=0.02 \
   --mpc=true --mpc_history=true --mpc_warm_start=true --plan.label=prior50keep4gd20_mpchw  # + warm start; session 43
+evaluate d4px196 d4px196p50keep4gd20ps1_prior $P50 --plan.keep_elites=4 --plan.grad_steps=20 --plan.grad_lr=0.02 \
+  --plan.seed=1 --plan.label=prior50keep4gd20ps1  # open loop at another planner seed: CEM's own spread; session 43
 for mpc in false true; do  # the same without the steps, ood only: is MPC's ood loss the shrinking horizon? session 42
   evaluate_ood d4px196 d4px196p50keep4gd0mpc${mpc}_prior $P50 --plan.keep_elites=4 --plan.grad_steps=0 --mpc=$mpc \
     --plan.label=prior50keep4gd0mpc$mpc
@@ -315,4 +317,4 @@ $BIN/python -m eval.quality "$OUT"/eval_baselines/*/results.json \
   "$OUT"/eval_d4px196p50keep4gd20{,mpc}_prior/*/results.json "$OUT"/eval_d4px196p50keep4gd0mpc{false,true}_prior/*/results.json \
   | tee "$OUT/quality_mpc_steps.md"  # session 42
 $BIN/python -m eval.quality "$OUT"/eval_baselines/*/results.json \
-  "$OUT"/eval_d4px196p50keep4gd20{,mpc,mpch,mpchw}_prior/*/results.json | tee "$OUT/quality_mpc_history.md"  # session 43
+  "$OUT"/eval_d4px196p50keep4gd20{,mpc,mpch,mpchw,ps1}_prior/*/results.json | tee "$OUT/quality_mpc_history.md"  # session 43
