@@ -416,16 +416,16 @@ class DeformWMPolicy(PreTrainedPolicy):
 
     # ---- rollouts --------------------------------------------------------------------
     def _rollout_normalized(self, z_hist: Tensor, a_hist: Tensor, actions: Tensor, member: int = 0,
-                            with_logvar: bool = False, history_kv: list | None = None):
+                            with_logvar: bool = False, past: list | None = None):
         """z_hist (B, h, N, D) real frames, a_hist (B, h-1, A) grips applied from the first
         h-1 of them, actions (B, T, A) normalised grips from the last frame on -> (B, T, N, D)
         (with ``with_logvar``, also each step's predicted log-variances (B, T, N, D)).
         Only real frames enter the transformer (padding would be invisible anyway).
-        ``history_kv``: history_kv()'s keys and values of these rows' first h-1 frames, if known."""
+        ``past``: history_kv()'s keys and values of these rows' first h-1 frames, if known."""
         n_hist = self.config.n_history
         dyn = self.members[member]
         if self.caches_rollout(dyn, z_hist.shape[1], actions.shape[1]):
-            return self._rollout_cached(dyn, z_hist, a_hist, actions, with_logvar, history_kv)
+            return self._rollout_cached(dyn, z_hist, a_hist, actions, with_logvar, past)
         zs, acts, preds, logvars = z_hist, a_hist, [], []
         for k in range(actions.shape[1]):
             acts = torch.cat([acts, actions[:, k : k + 1]], dim=1)
@@ -449,10 +449,10 @@ class DeformWMPolicy(PreTrainedPolicy):
         return past
 
     def _rollout_cached(self, dyn: LatentDynamics, z_hist: Tensor, a_hist: Tensor, actions: Tensor,
-                        with_logvar: bool = False, history_kv: list | None = None):
+                        with_logvar: bool = False, past: list | None = None):
         """_rollout_normalized computing each frame's tokens once (dynamics.step keeps the keys and values)."""
         feats = self._dynamics_grip_features
-        past = history_kv if history_kv is not None else self.history_kv(dyn, z_hist, a_hist)
+        past = past if past is not None else self.history_kv(dyn, z_hist, a_hist)
         preds, logvars = [], []
         z = z_hist[:, -1:]
         for k in range(actions.shape[1]):
@@ -494,11 +494,9 @@ class DeformWMPolicy(PreTrainedPolicy):
         cfg = self.config
         b = z_hist.shape[0]
         micro = max(1, cfg.plan_microbatch)
-        known = [None] * cfg.ensemble_size  # a replan's history is the same for all of a problem's candidates
-        if z_hist.shape[1] > 1:
-            with autocast(self.device, cfg.plan_bf16, "plan_bf16"):
-                known = [self.history_kv(dyn, z_hist, a_hist) if self.caches_rollout(dyn, z_hist.shape[1], horizon)
-                         else None for dyn in self.members]
+        with autocast(self.device, cfg.plan_bf16, "plan_bf16"):  # a replan's history: the same for all candidates
+            known = [self.history_kv(dyn, z_hist, a_hist) if self.caches_rollout(dyn, z_hist.shape[1], horizon)
+                     else None for dyn in self.members]
 
         def cost_fn(candidates: Tensor) -> Tensor:  # (B, S, T, A) -> (B, S)
             s = candidates.shape[1]
@@ -628,16 +626,16 @@ class DeformWMPolicy(PreTrainedPolicy):
         after each of them (the last one led to the current frame)."""
         z_now = self.encode(current_images)
         b, n_act = z_now.shape[0], len(self.config.action_low)
-        if history_images is None and history_actions is None:
-            return z_now[:, None], z_now.new_zeros(b, 0, n_act)
-        if history_images is None or history_actions is None:
+        if (history_images is None) != (history_actions is None):
             raise ValueError("plan: history_images and history_actions go together (the frames seen before the "
                              "current one and the grips applied after each)")
-        acts = torch.as_tensor(history_actions, dtype=torch.float32, device=self.device)
-        if acts.ndim != 3 or acts.shape[2] != n_act or tuple(history_images.shape[:2]) != (b, acts.shape[1]):
-            raise ValueError(f"plan: history_images of shape {tuple(history_images.shape)} and history_actions of "
-                             f"shape {tuple(acts.shape)} for {b} current images: expected (B={b}, k, ...) images "
-                             f"and (B={b}, k, {n_act}) grips, one grip after each frame")
+        acts = z_now.new_zeros(b, 0, n_act)
+        if history_actions is not None:
+            acts = torch.as_tensor(history_actions, dtype=torch.float32, device=self.device)
+            if acts.ndim != 3 or acts.shape[2] != n_act or tuple(history_images.shape[:2]) != (b, acts.shape[1]):
+                raise ValueError(f"plan: history_images of shape {tuple(history_images.shape)} and history_actions "
+                                 f"of shape {tuple(acts.shape)} for {b} current images: expected (B={b}, k, ...) "
+                                 f"images and (B={b}, k, {n_act}) grips, one grip after each frame")
         k = acts.shape[1]
         keep = min(k, self.config.n_history - 1)  # the dynamics sees n_history frames, the current one included
         if keep == 0:
@@ -670,7 +668,8 @@ class DeformWMPolicy(PreTrainedPolicy):
         zg = self.encode(goal_images)
         if z_hist.shape[0] != zg.shape[0]:
             raise ValueError(f"plan: {z_hist.shape[0]} current images but {zg.shape[0]} goal images")
-        plan, info = self._plan_latent(z_hist, a_hist, zg, horizon, self.warm_start_mean(init_actions, zg.shape[0], horizon))
+        init_mean = self.warm_start_mean(init_actions, zg.shape[0], horizon)
+        plan, info = self._plan_latent(z_hist, a_hist, zg, horizon, init_mean)
         actions = self.unnormalize_actions(plan).cpu().numpy().astype(np.float32)
         return actions, {"cem_costs": info["cem_costs"].cpu().numpy(), "final_cost": info["final_cost"].cpu().numpy(),
                          "plan_time_s": time.perf_counter() - t0}
