@@ -5,8 +5,14 @@
 Results files are grouped by goal set (the goal seeds identify it: a model-only run and a
 baselines run on the same goals pair up). Checkpoints of one configuration trained with several
 seeds are named `deform_wm[<encoder>]@<run>_s<seed>` (or `..._seed<seed>`); the seed suffix is
-stripped to group them. For each suite and configuration:
-- `CD`: mean over goals of the mean-L2 Chamfer distance (m), mean ± std over seeds;
+stripped to group them. A run planned with another planner seed (deform-eval --plan.seed=P, P != 0:
+other CEM draws from the same checkpoint) is one more run of its configuration, named `... [plan seed P]`,
+so the same label at several planner seeds needs no renaming; the `seeds` column then says training
+seeds x planner seeds, and a line under the table gives `/ noop` per planner seed. CEM's draws move a
+result by about as much as many levers (the planner-seed spread in policies/deform_wm/README.md),
+and one planner seed shared by every training seed leaves that spread out of the ± std. For each
+suite and configuration:
+- `CD`: mean over goals of the mean-L2 Chamfer distance (m), mean ± std over runs (seeds);
 - `/ noop`: mean over goals of the model's CD / mean over the same goals of no-op's, per seed,
   then mean ± std over seeds (the issue's headline ratio);
 - `paired diff`: per goal, model - no-op (averaged over seeds), mean ± standard error over goals,
@@ -37,10 +43,16 @@ from eval.goals import SUITE_NAMES, goal_suite
 
 METRIC = "chamfer_l2"
 _SEED = re.compile(r"_s(eed)?\d+$")
+_PLAN_SEED = re.compile(r" \[plan seed (\d+)\]$")
 
 
 def config_name(method: str) -> str:
-    return _SEED.sub("", method)
+    return _SEED.sub("", _PLAN_SEED.sub("", method))
+
+
+def plan_seed_of(method: str) -> int:
+    found = _PLAN_SEED.search(method)
+    return int(found.group(1)) if found else 0
 
 
 def suite_name(results: dict) -> str:
@@ -118,6 +130,8 @@ def collect_by_suite(all_results: list[dict]) -> dict[str, dict]:
                 method = oracle_label(c["samples"], c["iterations"], m.get("prior"), METRIC, c.get("elites", 4),
                                       c.get("seed", 0), c.get("keep_elites", 0))
             settings = method_settings(res, m)
+            if settings.get("plan_seed"):  # other CEM draws from the same checkpoint: another run
+                method = f"{method} [plan seed {settings['plan_seed']}]"
             earlier = seen.setdefault((name, method), (settings, src))
             if diff := differences(earlier[0], settings):
                 raise ValueError(f"suite {name}: {method!r} means other settings in {earlier[1]} than in {src} "
@@ -166,7 +180,10 @@ def quality_rows(suite: dict) -> list[dict]:
         per_seed = np.array([[methods[r][g] for g in goals] for r in runs])  # (seeds, goals)
         noop_cd = np.array([noop[g] for g in goals])
         diff = per_seed.mean(0) - noop_cd
-        row = {"config": cfg, "seeds": len(runs), "goals": len(goals),
+        plan_seeds = sorted({plan_seed_of(r) for r in runs})
+        trained = len({_PLAN_SEED.sub("", r) for r in runs})
+        row = {"config": cfg, "seeds": str(len(runs)) if len(plan_seeds) == 1 else f"{trained} x {len(plan_seeds)} planner",
+               "goals": len(goals),
                "cd": per_seed.mean(1), "ratio_noop": per_seed.mean(1) / noop_cd.mean(),
                "diff_mean": diff.mean(), "diff_sem": diff.std(ddof=1) / np.sqrt(len(diff)) if len(diff) > 1 else 0.0,
                "closer": int((diff < 0).sum())}
@@ -177,6 +194,8 @@ def quality_rows(suite: dict) -> list[dict]:
                 idx = [goals.index(g) for g in og]
                 row["vs_oracle"][name] = (per_seed[:, idx].mean(1) / np.mean([methods[name][g] for g in og]), len(og))
         row["per_goal"] = dict(zip(goals, per_seed.mean(0), strict=True))
+        if len(plan_seeds) > 1:  # {planner seed: the ratio of each of its runs}
+            row["by_plan_seed"] = {p: row["ratio_noop"][[plan_seed_of(r) == p for r in runs]] for p in plan_seeds}
         rows.append(row)
     ref = rows[0]["per_goal"] if rows else {}
     for row in rows[1:]:  # each configuration against the first one, paired on the goals both have
@@ -213,6 +232,10 @@ def quality_table(suites: dict[str, dict]) -> str:
                 vals = list(m[base].values())
                 out.append(f"| {base} | - | {np.mean(vals):.4f} ({len(vals)} goals) | "
                            f"{np.mean(vals) / np.mean([m['noop'][g] for g in m[base]]):.3f} |" + " |" * (3 + len(orc_cols)))
+        for r in rows:
+            if "by_plan_seed" in r:
+                out.append(f"\n{r['config']}, / noop per planner seed: "
+                           + "; ".join(f"{p}: {_fmt(v)} ({len(v)} runs)" for p, v in r["by_plan_seed"].items()))
         out.append("")
     return "\n".join(out)
 

@@ -137,3 +137,34 @@ def test_results_that_do_not_pair_are_refused_by_name(tmp_path):
     lines = table(write("f", [0.02, 0.03], oracle_elites=4), write("g", [0.02, 0.03], oracle_elites=8)).splitlines()
     header = next(line for line in lines if line.startswith("| configuration"))
     assert "| / oracle[16x5 elites 8] | / oracle[16x5] |" in header
+
+
+def test_planner_seeds_are_more_runs_of_one_configuration(tmp_path):
+    """The same checkpoint and label planned with --plan.seed 0 and 1 (other CEM draws) is one configuration
+    with two runs, not a refusal and not two configurations: the seeds column counts training x planner
+    seeds, the CD is the mean over both, and a line gives / noop per planner seed."""
+    seeds = [3_000_000, 3_000_001]
+
+    def write(name, method, plan_seed, cds):
+        path = tmp_path / f"{name}.json"
+        path.write_text(json.dumps({
+            "config": {"mpc": False, "plan_seed": plan_seed},
+            "goal_set": {"seeds": seeds, "min_grips": 3, "max_grips": 3, "suite": "in_horizon"},
+            "methods": {"noop": {"kind": "noop", "per_goal": [{"seed": s, "chamfer_l2": 0.05} for s in seeds]},
+                        method: {"kind": "policy", "checkpoint": method, "cem": {"samples": 16},
+                                 "per_goal": [{"seed": s, "chamfer_l2": c} for s, c in zip(seeds, cds, strict=True)]}}}))
+        return str(path)
+
+    files = [write(f"r{t}{p}", f"deform_wm[learned]+gd@run_s{t}", p, [0.02 + 0.002 * t + 0.004 * p, 0.03])
+             for t in (0, 1) for p in (0, 1)]
+    with contextlib.redirect_stdout(io.StringIO()) as out:
+        quality_main(files)
+    lines = out.getvalue().splitlines()
+    row = next(line for line in lines if line.startswith("| deform_wm[learned]+gd@run |"))
+    assert "| 2 x 2 planner |" in row
+    assert "| 0.0265 ± 0.0011 | 0.530 ± 0.022 |" in row  # CD per run: 0.025, 0.026 (plan seed 0), 0.027, 0.028
+    assert [line for line in lines if "per planner seed" in line] == [
+        "deform_wm[learned]+gd@run, / noop per planner seed: 0: 0.510 ± 0.010 (2 runs); 1: 0.550 ± 0.010 (2 runs)"]
+    with contextlib.redirect_stdout(io.StringIO()) as out:  # one planner seed: as before
+        quality_main(files[::2])
+    assert any(line.startswith("| deform_wm[learned]+gd@run | 2 |") for line in out.getvalue().splitlines())
