@@ -547,27 +547,35 @@ def plan_open_loop(policy, name, goal_set, executor, s: RunSettings) -> list[Goa
 
 
 def plan_mpc(policy, name, goal_set, executor, s: RunSettings) -> list[GoalRun]:
-    """Per goal, replan after every grip over the remaining grips (the horizon shrinks, so every
-    method makes `horizon` grips); with s.mpc_history from the frames and grips so far, with
-    s.mpc_warm_start from the previous plan's remaining grips."""
-    runs = []
-    for g in goal_set.goals:
-        ro = executor.start()
-        run, acts = GoalRun(ro, 0.0), None
-        for j in range(s.horizon):
-            replan = {}
-            if s.mpc_history and ro.grips:  # the frames before the current one, the grip after each
-                replan["history_images"] = np.stack([ro.start_image] + [gr.image for gr in ro.grips[:-1]])[None]
-                replan["history_actions"] = np.stack([gr.action for gr in ro.grips]).astype(np.float32)[None]
-            if s.mpc_warm_start and acts is not None:
-                replan["init_actions"] = acts[:, 1:]
-            acts, info = policy.plan(ro.final_image[None], g.image_224[None], s.horizon - j, **replan)
-            run.plan_time_s += info["plan_time_s"]
-            run.final_latent_cost = float(info["final_cost"][0])
-            run.plans.append((j + 1, info["cem_costs"][0]))
-            executor.grip(ro, acts[0, 0], where=f"{name}, goal {g.index}, grip {j + 1}")
-        runs.append(run)
-        s.progress()
+    """Replan after every grip over the remaining grips (the horizon shrinks, so every method makes
+    `horizon` grips), all goals in one batched CEM call per grip, as open loop plans them: the first
+    plan is open loop's own (the same inputs and draws), so MPC - open loop is the replanning alone.
+    Each goal's simulator state is kept as a snapshot between its grips (restore + the same grips is
+    bit-identical). With s.mpc_history the replans see the frames and grips so far, with
+    s.mpc_warm_start they start from the previous plan's remaining grips."""
+    goals, sim = goal_set.goals, executor.sim
+    runs, states = [], []
+    for _ in goals:
+        runs.append(GoalRun(executor.start(), 0.0))
+        states.append(sim.snapshot())
+    goal_images, acts = np.stack([g.image_224 for g in goals]), None
+    for j in range(s.horizon):
+        rollouts, replan = [r.rollout for r in runs], {}
+        if s.mpc_history and j:  # the frames before the current one, the grip after each
+            replan["history_images"] = np.stack([[ro.start_image] + [gr.image for gr in ro.grips[:-1]] for ro in rollouts])
+            replan["history_actions"] = np.stack([[gr.action for gr in ro.grips] for ro in rollouts]).astype(np.float32)
+        if s.mpc_warm_start and acts is not None:
+            replan["init_actions"] = acts[:, 1:]
+        acts, info = policy.plan(np.stack([ro.final_image for ro in rollouts]), goal_images, s.horizon - j, **replan)
+        for k, (g, run) in enumerate(zip(goals, runs, strict=True)):
+            run.plan_time_s += info["plan_time_s"] / len(goals)  # one batched plan: each goal's share
+            run.final_latent_cost = float(info["final_cost"][k])
+            run.plans.append((j + 1, info["cem_costs"][k]))
+            sim.restore(states[k])
+            executor.grip(run.rollout, acts[k, 0], where=f"{name}, goal {g.index}, grip {j + 1}")
+            states[k] = sim.snapshot()
+            if j == s.horizon - 1:
+                s.progress()
     return runs
 
 

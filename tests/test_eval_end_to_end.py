@@ -108,6 +108,13 @@ def test_mpc(artefacts):
 
     paths = {str(c.entity_path) for c in RrdReader(out / "rollouts.rrd").stream()}
     assert {"/deform_wm_learned_/goal_0/plan/grip_1/cem_cost", "/deform_wm_learned_/goal_0/plan/grip_2/cem_cost"} <= paths
+    # MPC plans all goals in one CEM call per grip, as open loop does: its first plan, and so its first
+    # grip, is open loop's own, and only the replans differ (the second grips; this tiny model's plans do)
+    ol = main([f"--policy.path={ckpt}", f"--goals.path={goals}", f"--output_dir={base / 'mpc_ol'}",
+               "--baselines=false", "--plan.horizon=2", "--update_cards=false"])
+    mpc_grips, ol_grips = ([g["actions"] for g in x["methods"]["deform_wm[learned]"]["per_goal"]] for x in (r, ol))
+    assert [a[0] for a in mpc_grips] == [a[0] for a in ol_grips]
+    assert [a[1] for a in mpc_grips] != [a[1] for a in ol_grips]
 
 
 def test_mpc_with_the_history_and_the_previous_plan(artefacts, tmp_path):
