@@ -180,10 +180,10 @@ def quality_rows(suite: dict) -> list[dict]:
         per_seed = np.array([[methods[r][g] for g in goals] for r in runs])  # (seeds, goals)
         noop_cd = np.array([noop[g] for g in goals])
         diff = per_seed.mean(0) - noop_cd
-        plan_seeds = sorted({plan_seed_of(r) for r in runs})
-        trained = len({_PLAN_SEED.sub("", r) for r in runs})
-        row = {"config": cfg, "seeds": str(len(runs)) if len(plan_seeds) == 1 else f"{trained} x {len(plan_seeds)} planner",
-               "goals": len(goals),
+        plan_seeds, trained = sorted({plan_seed_of(r) for r in runs}), len({_PLAN_SEED.sub("", r) for r in runs})
+        seeds = f"{trained} x {len(plan_seeds)} planner" if len(runs) == trained * len(plan_seeds) else \
+            f"{len(runs)} ({trained} trained, {len(plan_seeds)} planner)"  # not every pair was run
+        row = {"config": cfg, "seeds": str(len(runs)) if len(plan_seeds) == 1 else seeds, "goals": len(goals),
                "cd": per_seed.mean(1), "ratio_noop": per_seed.mean(1) / noop_cd.mean(),
                "diff_mean": diff.mean(), "diff_sem": diff.std(ddof=1) / np.sqrt(len(diff)) if len(diff) > 1 else 0.0,
                "closer": int((diff < 0).sum())}

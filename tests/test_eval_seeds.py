@@ -165,6 +165,9 @@ def test_planner_seeds_are_more_runs_of_one_configuration(tmp_path):
     assert "| 0.0265 ± 0.0011 | 0.530 ± 0.022 |" in row  # CD per run: 0.025, 0.026 (plan seed 0), 0.027, 0.028
     assert [line for line in lines if "per planner seed" in line] == [
         "deform_wm[learned]+gd@run, / noop per planner seed: 0: 0.510 ± 0.010 (2 runs); 1: 0.550 ± 0.010 (2 runs)"]
+    with contextlib.redirect_stdout(io.StringIO()) as out:  # not every training x planner pair
+        quality_main(files[:3])
+    assert any(line.startswith("| deform_wm[learned]+gd@run | 3 (2 trained, 2 planner) |") for line in out.getvalue().splitlines())
     with contextlib.redirect_stdout(io.StringIO()) as out:  # one planner seed: as before
         quality_main(files[::2])
     assert any(line.startswith("| deform_wm[learned]+gd@run | 2 |") for line in out.getvalue().splitlines())
