@@ -41,7 +41,9 @@
 # robust steps (gd20n03, gd20n10: --plan.grad_noise=0.03 / 0.1, 4 draws; sessions 36 and 40); MPC on top of the
 # steps (gd20mpc: --mpc=true, replan after every grip over the remaining ones; session 42); MPC whose replans
 # also see the frames and grips so far (gd20mpch: --mpc_history=true) and start from the previous plan's
-# remaining grips too (gd20mpchw: --mpc_warm_start=true; session 43).
+# remaining grips too (gd20mpchw: --mpc_warm_start=true; session 43); classic CEM against elite reuse with the steps at
+# planner seeds 0 and 1 (keep0gd20ps0 / ps1, keep4gd20ps1b) and MPC from the history with all goals in one CEM call
+# per grip (gd20mpchb; session 44).
 # ~4 h of one core per configuration on this 2-core CPU. Results: $OUT/quality.md
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -229,6 +231,17 @@ evaluate d4px196 d4px196p50keep4gd20mpchw_prior $P50 --plan.keep_elites=4 --plan
   --mpc=true --mpc_history=true --mpc_warm_start=true --plan.label=prior50keep4gd20_mpchw  # + warm start; session 43
 evaluate d4px196 d4px196p50keep4gd20ps1_prior $P50 --plan.keep_elites=4 --plan.grad_steps=20 --plan.grad_lr=0.02 \
   --plan.seed=1 --plan.label=prior50keep4gd20ps1  # open loop at another planner seed: CEM's own spread; session 43
+# Session 44: classic CEM (keep 0) against elite reuse (keep 4), both with the steps, at planner seeds 0 and 1 under
+# one label each (eval.quality counts a planner seed as one more run: 3 x 2 runs per configuration); and MPC from the
+# history planned for all goals in one CEM call per grip (deform-eval's MPC since 6d790f4: its first plan is open loop's)
+for seed in 0 1; do
+  evaluate d4px196 d4px196p50keep0gd20ps${seed}_prior $P50 --plan.keep_elites=0 --plan.grad_steps=20 --plan.grad_lr=0.02 \
+    --plan.seed=$seed --plan.label=prior50keep0gd20
+done
+evaluate d4px196 d4px196p50keep4gd20ps1b_prior $P50 --plan.keep_elites=4 --plan.grad_steps=20 --plan.grad_lr=0.02 \
+  --plan.seed=1 --plan.label=prior50keep4gd20  # the same label as d4px196p50keep4gd20_prior (seed 0)
+evaluate d4px196 d4px196p50keep4gd20mpchb_prior $P50 --plan.keep_elites=4 --plan.grad_steps=20 --plan.grad_lr=0.02 \
+  --mpc=true --mpc_history=true --plan.label=prior50keep4gd20_mpchb  # against d4px196p50keep4gd20_prior
 for mpc in false true; do  # the same without the steps, ood only: is MPC's ood loss the shrinking horizon? session 42
   evaluate_ood d4px196 d4px196p50keep4gd0mpc${mpc}_prior $P50 --plan.keep_elites=4 --plan.grad_steps=0 --mpc=$mpc \
     --plan.label=prior50keep4gd0mpc$mpc
