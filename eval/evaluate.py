@@ -151,6 +151,10 @@ class EvalConfig:
     # With --mpc: each replan starts CEM from the previous plan's remaining grips (and, with the prior,
     # scores them), so a replan cannot lose a plan it already had, by the model's cost.
     mpc_warm_start: bool = False
+    # With --mpc: how many grips to execute in all (default: the plan horizon). Each replan looks
+    # min(horizon, grips left) ahead, so a goal made with more grips than the horizon (the ood suite's
+    # 4-6) is within reach of the physics; the baselines still make `horizon` grips.
+    mpc_grips: int | None = None
     baselines: bool = True
     # Only what is given: the checkpoint's simulator is the base (eval/settings.py).
     sim: SimOverrides = field(default_factory=SimOverrides)
@@ -176,6 +180,7 @@ class RunSettings:
     grip_cfg: object
     mpc_history: bool = False
     mpc_warm_start: bool = False
+    mpc_grips: int | None = None  # None: horizon
     progress: Callable[[], None] = lambda: None  # called once per goal and method
 
 
@@ -245,6 +250,7 @@ def check_numeric_flags(args: EvalConfig) -> None:
         raise ValueError(f"--plan.iterations=0 with --plan.prior={p.prior} --plan.pick={p.pick}: 0 iterations "
                          f"executes the prior's best-ranked proposal, so it needs the prior and pick=best")
     _at_least("--random.draws", args.random.draws)
+    _at_least("--mpc_grips", args.mpc_grips)
     _at_least("--rerun_max_points", args.rerun_max_points)
     _at_least("--goals.num", args.goals.num)
     _at_least("--goals.min_grips", args.goals.min_grips)
@@ -436,9 +442,9 @@ def resolve(args: EvalConfig) -> Resolved:
     ckpts = [resolve_checkpoint(p) for p in split_policy_paths(args)]
     if not ckpts and not args.baselines:
         raise ValueError("nothing to evaluate: give --policy.path or leave --baselines=true")
-    for flag in ("mpc_history", "mpc_warm_start"):
+    for flag in ("mpc_history", "mpc_warm_start", "mpc_grips"):
         if getattr(args, flag) and not args.mpc:
-            raise ValueError(f"--{flag}=true changes MPC's replans, but --mpc=false (open loop plans once): "
+            raise ValueError(f"--{flag}={str(getattr(args, flag)).lower()} changes MPC's replans, but --mpc=false (open loop plans once): "
                              f"pass --mpc=true as well, or drop --{flag}")
     if not ckpts:
         log.warning("no --policy.path given: evaluating the baselines only (noop, random, replay)")
@@ -462,7 +468,8 @@ def resolve(args: EvalConfig) -> Resolved:
             raise ValueError(f"{c}: the policy was trained on {size}px images ({p.config.image_key}), but the "
                              f"evaluation renders {settings.render.out_size}px (render.out_size): they must match")
     horizon = args.plan.horizon or (policies[0].config.horizon if policies else DEFAULT_HORIZON)
-    run = RunSettings(horizon, args.mpc, args.random.draws, settings.grip, args.mpc_history, args.mpc_warm_start)
+    run = RunSettings(horizon, args.mpc, args.random.draws, settings.grip, args.mpc_history, args.mpc_warm_start,
+                      args.mpc_grips)
     spec = args.goals.resolved(horizon)
     if goal_set is not None and spec["suite"] is not None:
         for key in ("min_grips", "max_grips", "seed_base"):
@@ -548,25 +555,31 @@ def plan_open_loop(policy, name, goal_set, executor, s: RunSettings) -> list[Goa
 
 def plan_mpc(policy, name, goal_set, executor, s: RunSettings) -> list[GoalRun]:
     """Replan after every grip over the remaining grips (the horizon shrinks, so every method makes
-    `horizon` grips), all goals in one batched CEM call per grip, as open loop plans them: the first
-    plan is open loop's own (the same inputs and draws), so MPC - open loop is the replanning alone.
+    `horizon` grips; with s.mpc_grips, that many grips, each replan looking min(horizon, grips left)
+    ahead), all goals in one batched CEM call per grip, as open loop plans them: the first plan is
+    open loop's own (the same inputs and draws), so MPC - open loop is the replanning alone.
     Each goal's simulator state is kept as a snapshot between its grips (restore + the same grips is
     bit-identical). With s.mpc_history the replans see the frames and grips so far, with
-    s.mpc_warm_start they start from the previous plan's remaining grips."""
+    s.mpc_warm_start they start from the previous plan's remaining grips (then the box centre, where
+    CEM starts without it, for a grip the previous plan did not reach)."""
     goals, sim = goal_set.goals, executor.sim
+    n_grips = s.mpc_grips or s.horizon
     runs, states = [], []
     for _ in goals:
         runs.append(GoalRun(executor.start(), 0.0))
         states.append(sim.snapshot())
     goal_images, acts = np.stack([g.image_224 for g in goals]), None
-    for j in range(s.horizon):
-        rollouts, replan = [r.rollout for r in runs], {}
+    for j in range(n_grips):
+        rollouts, replan, ahead = [r.rollout for r in runs], {}, min(s.horizon, n_grips - j)
         if s.mpc_history and j:  # the frames before the current one, the grip after each
             replan["history_images"] = np.stack([[ro.start_image] + [gr.image for gr in ro.grips[:-1]] for ro in rollouts])
             replan["history_actions"] = np.stack([[gr.action for gr in ro.grips] for ro in rollouts]).astype(np.float32)
         if s.mpc_warm_start and acts is not None:
-            replan["init_actions"] = acts[:, 1:]
-        acts, info = policy.plan(np.stack([ro.final_image for ro in rollouts]), goal_images, s.horizon - j, **replan)
+            centre = (np.asarray(policy.config.action_low) + np.asarray(policy.config.action_high)) / 2
+            rest = acts[:, 1:ahead + 1]
+            pad = np.broadcast_to(centre, (len(goals), ahead - rest.shape[1], len(centre)))
+            replan["init_actions"] = np.concatenate([rest, pad], axis=1).astype(np.float32)
+        acts, info = policy.plan(np.stack([ro.final_image for ro in rollouts]), goal_images, ahead, **replan)
         for k, (g, run) in enumerate(zip(goals, runs, strict=True)):
             run.plan_time_s += info["plan_time_s"] / len(goals)  # one batched plan: each goal's share
             run.final_latent_cost = float(info["final_cost"][k])
@@ -574,7 +587,7 @@ def plan_mpc(policy, name, goal_set, executor, s: RunSettings) -> list[GoalRun]:
             sim.restore(states[k])
             executor.grip(run.rollout, acts[k, 0], where=f"{name}, goal {g.index}, grip {j + 1}")
             states[k] = sim.snapshot()
-            if j == s.horizon - 1:
+            if j == n_grips - 1:
                 s.progress()
     return runs
 
@@ -768,7 +781,8 @@ def run(args: EvalConfig) -> dict:
 
     results = {
         "config": {"policy_paths": [str(c) for c in r.ckpts], "mpc": args.mpc, "horizon": r.run.horizon,
-                   **({"mpc_history": args.mpc_history, "mpc_warm_start": args.mpc_warm_start} if args.mpc else {}),
+                   **({"mpc_history": args.mpc_history, "mpc_warm_start": args.mpc_warm_start,
+                       "mpc_grips": args.mpc_grips or r.run.horizon} if args.mpc else {}),
                    "random_draws": args.random.draws, "image_size": st.render.out_size,
                    "plan_seed": args.plan.seed, "settings_source": st.source,
                    "sim": plain_dict(st.sim), "grip": plain_dict(st.grip), "render": plain_dict(st.render)},

@@ -82,7 +82,7 @@ def method_settings(results: dict, m: dict) -> dict:
     planner the run's MPC flags and plan seed."""
     settings = {k: v for k, v in m.items() if k not in _NOT_SETTINGS}
     if m.get("kind") in ("policy", "joint"):
-        settings |= {k: v for k, v in results.get("config", {}).items() if k in ("mpc", "mpc_history", "mpc_warm_start", "plan_seed")}
+        settings |= {k: v for k, v in results.get("config", {}).items() if k in ("mpc", "mpc_history", "mpc_warm_start", "mpc_grips", "plan_seed")}
     return settings
 
 

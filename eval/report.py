@@ -70,7 +70,8 @@ def mpc_words(cfg: dict) -> str:
         return "open loop"
     extras = [w for k, w in (("mpc_history", "the frames and grips so far"),
                              ("mpc_warm_start", "the previous plan's remaining grips")) if cfg.get(k)]
-    return "MPC (replan after every grip" + (f", from {' and '.join(extras)}" if extras else "") + ")"
+    grips = f", {cfg['mpc_grips']} grips, each replan {cfg['horizon']} ahead at most" if cfg.get("mpc_grips", cfg["horizon"]) != cfg["horizon"] else ""
+    return "MPC (replan after every grip" + (f", from {' and '.join(extras)}" if extras else "") + grips + ")"
 
 
 def results_markdown(results: dict) -> str:

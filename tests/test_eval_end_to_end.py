@@ -132,6 +132,28 @@ def test_mpc_with_the_history_and_the_previous_plan(artefacts, tmp_path):
         out / "results.md").read_text()
 
 
+def test_mpc_grips_beyond_the_horizon(artefacts, tmp_path):
+    base, goals, ckpt = artefacts
+    flags = [f"--policy.path={ckpt}", f"--goals.path={goals}", "--baselines=false", "--plan.horizon=2",
+             "--update_cards=false", "--mpc_grips=3"]
+    with pytest.raises(ValueError, match=r"--mpc_grips=3 changes MPC's replans, but --mpc=false"):
+        main(flags + [f"--output_dir={tmp_path / 'o'}"])
+    with pytest.raises(ValueError, match=r"--mpc_grips=0: expected >= 1"):
+        main(flags[:-1] + ["--mpc_grips=0", "--mpc=true", f"--output_dir={tmp_path / 'o'}"])
+    assert not (tmp_path / "o").exists()
+    # 3 grips at horizon 2: every replan looks 2 ahead but the last (1); the first plan is open loop's own,
+    # and the warm start pads the previous plan's one remaining grip with the box centre to 2
+    out = base / "mpc_grips"
+    r = main(flags + [f"--output_dir={out}", "--mpc=true", "--mpc_history=true", "--mpc_warm_start=true"])
+    assert r["config"]["mpc_grips"] == 3 and r["config"]["horizon"] == 2
+    per_goal = r["methods"]["deform_wm[learned]"]["per_goal"]
+    assert all(len(g["actions"]) == 3 and len(g["chamfer_l2_per_grip"]) == 4 for g in per_goal)
+    ol = main([f"--policy.path={ckpt}", f"--goals.path={goals}", f"--output_dir={tmp_path / 'ol'}",
+               "--baselines=false", "--plan.horizon=2", "--update_cards=false"])
+    assert [g["actions"][0] for g in per_goal] == [g["actions"][0] for g in ol["methods"]["deform_wm[learned]"]["per_goal"]]
+    assert "3 grips, each replan 2 ahead at most" in (out / "results.md").read_text()
+
+
 def test_method_names_for_several_checkpoints():
     from types import SimpleNamespace
 
