@@ -443,9 +443,9 @@ def resolve(args: EvalConfig) -> Resolved:
     if not ckpts and not args.baselines:
         raise ValueError("nothing to evaluate: give --policy.path or leave --baselines=true")
     for flag in ("mpc_history", "mpc_warm_start", "mpc_grips"):
-        if getattr(args, flag) and not args.mpc:
-            raise ValueError(f"--{flag}={str(getattr(args, flag)).lower()} changes MPC's replans, but --mpc=false (open loop plans once): "
-                             f"pass --mpc=true as well, or drop --{flag}")
+        if (value := getattr(args, flag)) and not args.mpc:
+            raise ValueError(f"--{flag}={str(value).lower()} changes MPC's replans, but --mpc=false (open loop "
+                             f"plans once): pass --mpc=true as well, or drop --{flag}")
     if not ckpts:
         log.warning("no --policy.path given: evaluating the baselines only (noop, random, replay)")
     check_output_dir(out_dir, args.overwrite, args.goals.path is not None)
