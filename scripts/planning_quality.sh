@@ -43,7 +43,8 @@
 # also see the frames and grips so far (gd20mpch: --mpc_history=true) and start from the previous plan's
 # remaining grips too (gd20mpchw: --mpc_warm_start=true; session 43); classic CEM against elite reuse with the steps at
 # planner seeds 0 and 1 (keep0gd20ps0 / ps1, keep4gd20ps1b) and MPC from the history with all goals in one CEM call
-# per grip (gd20mpchb; session 44, measured in session 45, and at planner seed 1: gd20mpchbps1).
+# per grip (gd20mpchb; session 44, measured in session 45, and at planner seed 1: gd20mpchbps1); MPC from the history
+# executing 6 grips toward the ood goals, each replan 3 ahead at most (gd20mpchbg6: --mpc_grips=6; session 46).
 # ~4 h of one core per configuration on this 2-core CPU. Results: $OUT/quality.md
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -244,6 +245,8 @@ evaluate d4px196 d4px196p50keep4gd20mpchb_prior $P50 --plan.keep_elites=4 --plan
   --mpc=true --mpc_history=true --plan.label=prior50keep4gd20_mpchb  # against d4px196p50keep4gd20_prior
 evaluate d4px196 d4px196p50keep4gd20mpchbps1_prior $P50 --plan.keep_elites=4 --plan.grad_steps=20 --plan.grad_lr=0.02 \
   --mpc=true --mpc_history=true --plan.seed=1 --plan.label=prior50keep4gd20_mpchb  # against keep4gd20ps1b; session 45
+evaluate_ood d4px196 d4px196p50keep4gd20mpchbg6_prior $P50 --plan.keep_elites=4 --plan.grad_steps=20 --plan.grad_lr=0.02 \
+  --mpc=true --mpc_history=true --mpc_grips=6 --plan.label=prior50keep4gd20_mpchb_g6  # 6 grips toward 4-6-grip goals; session 46
 for mpc in false true; do  # the same without the steps, ood only: is MPC's ood loss the shrinking horizon? session 42
   evaluate_ood d4px196 d4px196p50keep4gd0mpc${mpc}_prior $P50 --plan.keep_elites=4 --plan.grad_steps=0 --mpc=$mpc \
     --plan.label=prior50keep4gd0mpc$mpc
