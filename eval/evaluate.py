@@ -180,7 +180,7 @@ class RunSettings:
     grip_cfg: object
     mpc_history: bool = False
     mpc_warm_start: bool = False
-    mpc_grips: int | None = None  # None: horizon
+    mpc_grips: int = 0  # grips MPC executes: --mpc_grips, else the horizon
     progress: Callable[[], None] = lambda: None  # called once per goal and method
 
 
@@ -469,7 +469,7 @@ def resolve(args: EvalConfig) -> Resolved:
                              f"evaluation renders {settings.render.out_size}px (render.out_size): they must match")
     horizon = args.plan.horizon or (policies[0].config.horizon if policies else DEFAULT_HORIZON)
     run = RunSettings(horizon, args.mpc, args.random.draws, settings.grip, args.mpc_history, args.mpc_warm_start,
-                      args.mpc_grips)
+                      args.mpc_grips or horizon)
     spec = args.goals.resolved(horizon)
     if goal_set is not None and spec["suite"] is not None:
         for key in ("min_grips", "max_grips", "seed_base"):
@@ -562,8 +562,8 @@ def plan_mpc(policy, name, goal_set, executor, s: RunSettings) -> list[GoalRun]:
     bit-identical). With s.mpc_history the replans see the frames and grips so far, with
     s.mpc_warm_start they start from the previous plan's remaining grips (then the box centre, where
     CEM starts without it, for a grip the previous plan did not reach)."""
-    goals, sim = goal_set.goals, executor.sim
-    n_grips = s.mpc_grips or s.horizon
+    goals, sim, n_grips = goal_set.goals, executor.sim, s.mpc_grips
+    centre = (np.asarray(policy.config.action_low) + np.asarray(policy.config.action_high)) / 2
     runs, states = [], []
     for _ in goals:
         runs.append(GoalRun(executor.start(), 0.0))
@@ -575,7 +575,6 @@ def plan_mpc(policy, name, goal_set, executor, s: RunSettings) -> list[GoalRun]:
             replan["history_images"] = np.stack([[ro.start_image] + [gr.image for gr in ro.grips[:-1]] for ro in rollouts])
             replan["history_actions"] = np.stack([[gr.action for gr in ro.grips] for ro in rollouts]).astype(np.float32)
         if s.mpc_warm_start and acts is not None:
-            centre = (np.asarray(policy.config.action_low) + np.asarray(policy.config.action_high)) / 2
             rest = acts[:, 1:ahead + 1]
             pad = np.broadcast_to(centre, (len(goals), ahead - rest.shape[1], len(centre)))
             replan["init_actions"] = np.concatenate([rest, pad], axis=1).astype(np.float32)
@@ -782,7 +781,7 @@ def run(args: EvalConfig) -> dict:
     results = {
         "config": {"policy_paths": [str(c) for c in r.ckpts], "mpc": args.mpc, "horizon": r.run.horizon,
                    **({"mpc_history": args.mpc_history, "mpc_warm_start": args.mpc_warm_start,
-                       "mpc_grips": args.mpc_grips or r.run.horizon} if args.mpc else {}),
+                       "mpc_grips": r.run.mpc_grips} if args.mpc else {}),
                    "random_draws": args.random.draws, "image_size": st.render.out_size,
                    "plan_seed": args.plan.seed, "settings_source": st.source,
                    "sim": plain_dict(st.sim), "grip": plain_dict(st.grip), "render": plain_dict(st.render)},
