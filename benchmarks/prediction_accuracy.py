@@ -4,11 +4,15 @@ prediction (real history) and its open-loop rollout from the untouched cube (the
 it), with latents averaged over k x k patch windows as the planner's cost does
 (policy.cem_cost_pool). Ratio 1.0: the model predicts nothing; 0.0: it predicts everything.
 
-    .venv/bin/python benchmarks/prediction_accuracy.py DATASET_ROOT CHECKPOINT [CHECKPOINT ...]
+    .venv/bin/python benchmarks/prediction_accuracy.py DATASET_ROOT CHECKPOINT [CHECKPOINT ...] [--per_grip] [--plot PNG]
     e.g. outputs/paper/plasticine_grips outputs/paper/train/learned_seed0
+
+--per_grip also prints the ratios of each grip of the episodes (grip t: the transition from the
+shape after t - 1 grips), and --plot draws them per checkpoint: on episodes with more grips than
+the training data's (deform-export --grips=6), how the model does on shapes it never saw grip.
 """
 
-import sys
+import argparse
 from pathlib import Path
 
 import numpy as np
@@ -20,32 +24,82 @@ from policies.deform_wm.modeling_deform_wm import DeformWMPolicy
 from policies.deform_wm.train import split_episodes
 
 POOLS = (1, 2)
+KINDS = ("no-change", "one-step", "open-loop")
 
 
-def main() -> None:
-    root, runs = Path(sys.argv[1]), sys.argv[2:]
+def val_episodes(root: Path) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """(images (F, 3, h, w), actions (F - 1, 4)) per val episode; the last frame's action is padding."""
     ds = LeRobotDataset("local/prediction_accuracy", root=root, episodes=split_episodes(root, "val"))
     frames: dict[int, list] = {}
     for i in range(len(ds)):
         s = ds[i]
         frames.setdefault(int(s["episode_index"]), []).append((s["observation.images.top"], s["action"]))
-    print(f"{len(frames)} val episodes of {root}")
-    for run in runs:
+    return [(torch.stack([f[0] for f in ep]), torch.stack([f[1] for f in ep])[:-1]) for ep in frames.values()]
+
+
+@torch.no_grad()
+def grip_costs(policy: DeformWMPolicy, episodes) -> dict[int, np.ndarray]:
+    """pool -> (grips, 3) summed latent costs of KINDS at each grip index over the episodes, and their counts."""
+    grips = max(len(a) for _, a in episodes)
+    sums = {k: np.zeros((grips, len(KINDS))) for k in POOLS}
+    counts = np.zeros(grips)
+    for images, actions in episodes:
+        z = policy.encode(images)
+        open_loop = policy.rollout(z[:1], actions[None])[0]
+        for t in range(len(actions)):
+            one_step = policy.rollout(z[None, : t + 1], actions[None, t : t + 1],
+                                      actions[None, :t] if t else None)[0, -1]
+            counts[t] += 1
+            for k in POOLS:
+                sums[k][t] += [policy.latent_cost(pred, z[t + 1], pool=k).item() for pred in (z[t], one_step, open_loop[t])]
+    return sums, counts
+
+
+def plot(path: Path, ratios: dict[str, np.ndarray], root: Path) -> None:
+    """One line per checkpoint and kind: ratio to no-change against the grip index (pool 2, the planner's)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 4))
+    for i, (name, r) in enumerate(ratios.items()):
+        grips = np.arange(1, len(r) + 1)
+        ax.plot(grips, r[:, 0], "-o", color=f"C{i}", label=f"{name} one-step")
+        ax.plot(grips, r[:, 1], "--s", color=f"C{i}", label=f"{name} open-loop")
+    ax.axhline(1.0, color="grey", lw=0.8)
+    ax.set(xlabel="grip of the val episode", ylabel="latent MSE / no-change (pool 2)",
+           title=f"prediction error per grip: {root.name} val")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    print(f"wrote {path}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("root", type=Path, help="a deform-export dataset with a val split")
+    ap.add_argument("runs", nargs="+", help="training runs or pretrained_model folders")
+    ap.add_argument("--per_grip", action="store_true", help="also the ratios of each grip index")
+    ap.add_argument("--plot", type=Path, default=None, help="PNG of the per-grip ratios (pool 2)")
+    args = ap.parse_args()
+    episodes = val_episodes(args.root)
+    print(f"{len(episodes)} val episodes of {args.root}")
+    ratios = {}
+    for run in args.runs:
         policy = DeformWMPolicy.from_pretrained(resolve_checkpoint(run)).eval()
-        sums = {k: np.zeros(3) for k in POOLS}  # copy, one-step, open loop
-        for episode in frames.values():
-            images = torch.stack([f[0] for f in episode])
-            actions = torch.stack([f[1] for f in episode])[:-1]  # the last frame's action is padding
-            z = policy.encode(images)
-            open_loop = policy.rollout(z[:1], actions[None])[0]
-            for t in range(len(actions)):
-                one_step = policy.rollout(z[None, : t + 1], actions[None, t : t + 1],
-                                          actions[None, :t] if t else None)[0, -1]
-                for k in POOLS:
-                    sums[k] += [policy.latent_cost(pred, z[t + 1], pool=k).item() for pred in (z[t], one_step, open_loop[t])]
-        for k, (copy, one, open_) in sums.items():
-            print(f"{Path(run).name:<28} pool {k}: no-change {copy:.3f}  one-step {one:.3f} (ratio {one / copy:.2f})"
+        sums, counts = grip_costs(policy, episodes)
+        name = Path(run).name
+        for k, s in sums.items():
+            copy, one, open_ = s.sum(0)
+            print(f"{name:<28} pool {k}: no-change {copy:.3f}  one-step {one:.3f} (ratio {one / copy:.2f})"
                   f"  open-loop {open_:.3f} (ratio {open_ / copy:.2f})")
+        r = sums[2][:, 1:] / sums[2][:, :1]
+        ratios[name] = r
+        if args.per_grip or args.plot:
+            print(f"{name:<28} pool 2 per grip (episodes): " + "; ".join(
+                f"{t + 1} ({int(counts[t])}): one-step {a:.2f}, open-loop {b:.2f}" for t, (a, b) in enumerate(r)))
+    if args.plot:
+        plot(args.plot, ratios, args.root)
 
 
 if __name__ == "__main__":

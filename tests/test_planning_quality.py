@@ -359,3 +359,36 @@ def test_plan_prior_for_a_checkpoint_reads_the_dataset_its_train_config_names(ti
     (ckpt / "train_config.json").unlink()
     with pytest.raises(ValueError, match="stores no 2-grip policy.cem_prior_actions"):
         prior_windows(ckpt, one_grip, 2)
+
+
+def test_prediction_accuracy_per_grip(tmp_path):
+    """benchmarks/prediction_accuracy.py's per-grip sums: one count per val episode at each grip, the no-change cost
+    of grip t is that of frame t-1 against frame t, and at grip 1 the one-step prediction is the open loop's (both
+    from the real cube) while later ones are not (real history against fed-back predictions); the PNG is written."""
+    import importlib.util
+    from pathlib import Path
+
+    import numpy as np
+
+    from tests.wm_fixtures import write_synthetic_grip_dataset
+
+    path = Path(__file__).resolve().parent.parent / "benchmarks" / "prediction_accuracy.py"
+    spec = importlib.util.spec_from_file_location("prediction_accuracy", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    root = write_synthetic_grip_dataset(tmp_path / "grips3", repo_id="local/grips3", episodes=3, val_episodes=2, grips=3)
+    episodes = bench.val_episodes(root)
+    assert [(len(images), len(actions)) for images, actions in episodes] == [(4, 3), (4, 3)]
+    torch.manual_seed(0)
+    policy = DeformWMPolicy(tiny_config()).eval()
+    sums, counts = bench.grip_costs(policy, episodes)
+    assert counts.tolist() == [2, 2, 2]
+    with torch.no_grad():
+        zs = [policy.encode(images) for images, _ in episodes]
+    for k in bench.POOLS:
+        copy = [sum(policy.latent_cost(z[t], z[t + 1], pool=k).item() for z in zs) for t in range(3)]
+        np.testing.assert_allclose(sums[k][:, 0], copy, rtol=1e-5)
+        assert sums[k][0, 1] == pytest.approx(sums[k][0, 2], rel=1e-5)
+        assert not np.allclose(sums[k][1:, 1], sums[k][1:, 2], rtol=1e-3)
+    bench.plot(tmp_path / "per_grip.png", {"tiny": sums[2][:, 1:] / sums[2][:, :1]}, root)
+    assert (tmp_path / "per_grip.png").stat().st_size > 1000
