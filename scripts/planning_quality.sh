@@ -26,6 +26,8 @@
 #           CEM and 4 kept with its own 490 (session 32); d500d4px196st2450 the same trained 2450 steps (1.25
 #           epochs, as d500px196e10's 2450 without copies), 4 kept with the 50 unmoved proposals and classic CEM
 #           with its own 490 (session 33)
+#   g6d4px196 d4px196 on data6g's 25 train episodes of 6 grips + their 7 moved copies each (still 150 simulated grips =
+#           7.7 min), 750 steps; open loop and MPC from the history at 6 grips with data6g's 100 windows (session 47)
 #   and, with base's and px196's checkpoints, CEM 64 x 30 (--plan.label=c64x30) and the elite mean
 #   executed instead of the best sample (--plan.pick=mean, label mean); px196 with MPC and at 16 x 5;
 #   the data prior (--plan.prior=true) and the cost through the patch decoder (--plan.cost_space=decoded);
@@ -44,7 +46,8 @@
 # remaining grips too (gd20mpchw: --mpc_warm_start=true; session 43); classic CEM against elite reuse with the steps at
 # planner seeds 0 and 1 (keep0gd20ps0 / ps1, keep4gd20ps1b) and MPC from the history with all goals in one CEM call
 # per grip (gd20mpchb; session 44, measured in session 45, and at planner seed 1: gd20mpchbps1); MPC from the history
-# executing 6 grips toward the ood goals, each replan 3 ahead at most (gd20mpchbg6: --mpc_grips=6; session 46).
+# executing 6 grips toward the ood goals, each replan 3 ahead at most (gd20mpchbg6: --mpc_grips=6; session 46), and
+# both again on g6d4px196 (session 47: training seeds 0 and 1 were run).
 # ~4 h of one core per configuration on this 2-core CPU. Results: $OUT/quality.md
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -71,6 +74,7 @@ mkdir -p "$OUT"
 [ -f "$OUT/data500/meta/info.json" ] || $BIN/python -c "from eval.collect import append_episodes; \
   append_episodes('$OUT/data210', '$OUT/extra290', '$OUT/data500', {'offline': 'random episodes, seeds 235-524'})"
 [ -f "$OUT/data60_d4/meta/info.json" ] || $BIN/deform-augment --root="$OUT/data60" --output_root="$OUT/data60_d4"
+[ -f "$OUT/data6g_d4/meta/info.json" ] || $BIN/deform-augment --root="$OUT/data6g" --output_root="$OUT/data6g_d4"
 [ -f "$OUT/data500_d4/meta/info.json" ] || $BIN/deform-augment --root="$OUT/data500" --output_root="$OUT/data500_d4"
 [ -f "$OUT/data85/meta/info.json" ] || $BIN/python -c "from eval.collect import append_episodes; \
   append_episodes('$OUT/data60', '$OUT/extra25', '$OUT/data85', {'offline': 'random episodes, seeds 60-84'})"
@@ -111,6 +115,7 @@ for s in 0 1 2; do
   train d500px196 $s "$OUT/data500" --policy.encoder_input_size=196 --epochs=6
   train d500px196e10 $s "$OUT/data500" --policy.encoder_input_size=196
   train d4px196 $s "$OUT/data60_d4" --policy.encoder_input_size=196 --epochs=3.75  # 750 steps
+  train g6d4px196 $s "$OUT/data6g_d4" --policy.encoder_input_size=196 --steps=750  # d4px196's steps
   train d4px196st1500 $s "$OUT/data60_d4" --policy.encoder_input_size=196 --epochs=7.5 --save_freq=500
   train d4px196st3000 $s "$OUT/data60_d4" --policy.encoder_input_size=196 --epochs=15 --save_freq=1000
   train d4ms $s "$OUT/data60_d4" --policy.encoder_input_size=196 --epochs=3.75 --policy.multistep_weight=1.0
@@ -247,6 +252,11 @@ evaluate d4px196 d4px196p50keep4gd20mpchbps1_prior $P50 --plan.keep_elites=4 --p
   --mpc=true --mpc_history=true --plan.seed=1 --plan.label=prior50keep4gd20_mpchb  # against keep4gd20ps1b; session 45
 evaluate_ood d4px196 d4px196p50keep4gd20mpchbg6_prior $P50 --plan.keep_elites=4 --plan.grad_steps=20 --plan.grad_lr=0.02 \
   --mpc=true --mpc_history=true --mpc_grips=6 --plan.label=prior50keep4gd20_mpchb_g6  # 6 grips toward 4-6-grip goals; session 46
+P6G="--plan.prior=true --plan.prior_dataset=$OUT/data6g"  # data6g's 100 windows of 3 grips (4 per 6-grip episode)
+evaluate g6d4px196 g6d4px196p100keep4gd20_prior $P6G --plan.keep_elites=4 --plan.grad_steps=20 --plan.grad_lr=0.02 \
+  --plan.label=prior100keep4gd20  # deeper episodes, open loop: against d4px196p50keep4gd20_prior; session 47
+evaluate_ood g6d4px196 g6d4px196p100keep4gd20mpchbg6_prior $P6G --plan.keep_elites=4 --plan.grad_steps=20 --plan.grad_lr=0.02 \
+  --mpc=true --mpc_history=true --mpc_grips=6 --plan.label=prior100keep4gd20_mpchb_g6  # against the two rows above
 for mpc in false true; do  # the same without the steps, ood only: is MPC's ood loss the shrinking horizon? session 42
   evaluate_ood d4px196 d4px196p50keep4gd0mpc${mpc}_prior $P50 --plan.keep_elites=4 --plan.grad_steps=0 --mpc=$mpc \
     --plan.label=prior50keep4gd0mpc$mpc
