@@ -38,8 +38,8 @@ def val_episodes(root: Path) -> list[tuple[torch.Tensor, torch.Tensor]]:
 
 
 @torch.no_grad()
-def grip_costs(policy: DeformWMPolicy, episodes) -> dict[int, np.ndarray]:
-    """pool -> (grips, 3) summed latent costs of KINDS at each grip index over the episodes, and their counts."""
+def grip_costs(policy: DeformWMPolicy, episodes) -> tuple[dict[int, np.ndarray], np.ndarray]:
+    """({pool: (grips, 3) latent costs of KINDS summed over the episodes at each grip index}, (grips,) episodes per grip)."""
     grips = max(len(a) for _, a in episodes)
     sums = {k: np.zeros((grips, len(KINDS))) for k in POOLS}
     counts = np.zeros(grips)
