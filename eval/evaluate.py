@@ -96,6 +96,10 @@ class PlanArgs:
     iterations: int | None = None
     elites: int | None = None
     keep_elites: int | None = None  # policy.cem_keep_elites override: elites that compete again in the next iteration (0: classic CEM)
+    # policy.cem_cost override: "final", the latent cost of the last predicted frame; "sum", summed over the
+    # horizon's frames, so a plan is also scored by how close each grip gets (MPC's replans then cannot
+    # postpone the goal to a horizon that moves with them)
+    cost: str | None = None
     cost_pool: int | None = None  # policy.cem_cost_pool override (patch window averaged before the cost)
     cost_levels: int | None = None  # policy.cem_cost_levels override (pyramid of windows pool, 2 pool, ...)
     cost_space: str | None = None  # policy.cem_cost_space override: "latent" | "decoded" (the patch decoder's pixels)
@@ -261,11 +265,12 @@ def check_numeric_flags(args: EvalConfig) -> None:
         raise ValueError(f"--plan.bf16={p.bf16!r}: expected one of {tuple(BF16_CHOICES)}")
     if p.pick is not None and p.pick not in CEM_PICKS:
         raise ValueError(f"--plan.pick={p.pick!r}: expected one of {CEM_PICKS}")
-    if p.cost_space is not None:
-        from policies.deform_wm.configuration_deform_wm import CEM_COST_SPACES
+    from policies.deform_wm.configuration_deform_wm import CEM_COST_SPACES, CEM_COSTS
 
-        if p.cost_space not in CEM_COST_SPACES:
-            raise ValueError(f"--plan.cost_space={p.cost_space!r}: expected one of {CEM_COST_SPACES}")
+    if p.cost is not None and p.cost not in CEM_COSTS:
+        raise ValueError(f"--plan.cost={p.cost!r}: expected one of {CEM_COSTS}")
+    if p.cost_space is not None and p.cost_space not in CEM_COST_SPACES:
+        raise ValueError(f"--plan.cost_space={p.cost_space!r}: expected one of {CEM_COST_SPACES}")
     for flag, value in (("--plan.disagreement_weight", p.disagreement_weight),
                         ("--plan.uncertainty_weight", p.uncertainty_weight)):
         if value is not None and value < 0:
@@ -309,6 +314,7 @@ def load_policy(ckpt: Path, args: EvalConfig):
         c.cem_keep_elites = p.keep_elites
     if not 0 <= c.kept_elites() <= c.cem_elites:
         raise ValueError(f"--plan.keep_elites={c.kept_elites()}: expected 0..elites={c.cem_elites} (of {ckpt})")
+    c.cem_cost = c.cem_cost if p.cost is None else p.cost
     c.cem_cost_pool = c.cem_cost_pool if p.cost_pool is None else p.cost_pool
     if not 1 <= c.cem_cost_pool <= c.patches_per_side:
         raise ValueError(f"--plan.cost_pool={c.cem_cost_pool}: expected 1..{c.patches_per_side} "

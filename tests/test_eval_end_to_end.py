@@ -207,17 +207,22 @@ def test_cost_levels_override_is_checked(tmp_path, artefacts):
     assert load_policy(ckpt, args).config.cem_cost_levels == 2
 
 
-def test_cost_space_override_is_checked(tmp_path, artefacts):
+@pytest.mark.parametrize("flag, bad, expected, good, field", [
+    ("cost_space", "pixels", r"\('latent', 'decoded'\)", "decoded", "cem_cost_space"),  # the tiny learned model has a decoder
+    ("cost", "mean", r"\('final', 'sum'\)", "sum", "cem_cost"),
+])
+def test_cost_overrides_are_checked(tmp_path, artefacts, flag, bad, expected, good, field):
     from eval.evaluate import EvalConfig, load_policy
 
     _, goals, ckpt = artefacts
-    with pytest.raises(ValueError, match=r"--plan.cost_space='pixels': expected one of \('latent', 'decoded'\)"):
+    with pytest.raises(ValueError, match=rf"--plan.{flag}='{bad}': expected one of {expected}"):
         main([f"--policy.path={ckpt}", f"--goals.path={goals}", f"--output_dir={tmp_path / 'o'}",
-              "--plan.cost_space=pixels"])
+              f"--plan.{flag}={bad}"])
     assert not (tmp_path / "o").exists()
     args = EvalConfig()
-    args.plan.cost_space = "decoded"
-    assert load_policy(ckpt, args).config.cem_cost_space == "decoded"  # the tiny learned model has a decoder
+    assert getattr(load_policy(ckpt, args).config, field) != good  # the checkpoint's own
+    setattr(args.plan, flag, good)
+    assert getattr(load_policy(ckpt, args).config, field) == good
 
 
 def test_goal_set_with_other_particle_count(tmp_path, artefacts):

@@ -406,6 +406,31 @@ def assert_same_plan_under_inference_mode(policy, cur, goal, plan):
     np.testing.assert_allclose(first.numpy(), plan[:, 0], atol=1e-6)
 
 
+def test_sum_cost_scores_every_predicted_frame():
+    """cem_cost: "final" scores a candidate by its last predicted frame's latent cost, "sum" by the sum
+    over all the horizon's frames (each step's own latent cost, as rollout predicts it)."""
+    torch.manual_seed(0)
+    final = DeformWMPolicy(tiny_config(plan_bf16=False)).eval()
+    for dyn in final.members:  # the zero-initialised delta head would predict "no change" whatever the grips
+        torch.nn.init.normal_(dyn.head.weight, std=0.2)
+    summed = DeformWMPolicy(tiny_config(plan_bf16=False, cem_cost="sum")).eval()
+    summed.load_state_dict(final.state_dict())
+    cur, goal = torch.rand(2, 3, 224, 224), torch.rand(2, 3, 224, 224)
+    z0, zg, horizon = final.encode(cur), final.encode(goal), final.config.horizon
+    assert horizon > 1
+    candidates = 2 * torch.rand(2, 5, horizon, 4) - 1  # normalised grips, (B, S, T, A)
+    with torch.no_grad():
+        costs = [p.planning_cost(z0[:, None], z0.new_zeros(2, 0, 4), zg, horizon)(candidates) for p in (final, summed)]
+        preds = torch.stack([final._rollout_normalized(z0[:, None], z0.new_zeros(2, 0, 4), candidates[:, s])
+                             for s in range(5)], dim=1)  # (B, S, T, N, D)
+        per_step = final.latent_cost(preds, zg[:, None, None])  # (B, S, T)
+    np.testing.assert_allclose(costs[0].numpy(), per_step[..., -1].numpy(), rtol=1e-5)
+    np.testing.assert_allclose(costs[1].numpy(), per_step.sum(-1).numpy(), rtol=1e-5)
+    assert (costs[1] > costs[0]).all()
+    with pytest.raises(ValueError, match=r"policy.cem_cost='mean': expected one of \('final', 'sum'\)"):
+        tiny_config(cem_cost="mean")
+
+
 def test_gradient_steps_lower_the_plans_cost_and_report_the_cost_they_reach():
     """cem_grad_steps refines CEM's plan down the rollout's gradient: the same CEM search, a plan in the
     action box whose model cost is lower (never higher) than CEM's, and final_cost its actual cost."""
