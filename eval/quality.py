@@ -27,6 +27,8 @@ suite and configuration:
 `--per_goal` adds a table per suite of every goal an oracle ran on (no-op's distance, each oracle and
 each configuration over no-op); `--plot PNG` draws the oracles' best cost so far per CEM iteration
 over no-op, one line per goal, with each configuration's distance on that goal at the right.
+`--per_grip` adds a table per suite of each configuration's distance / no-op after each grip executed
+(mean ± std over runs), `--per_grip_plot PNG` draws it: where an MPC episode gets close and where it drifts.
 """
 
 from __future__ import annotations
@@ -104,7 +106,8 @@ def source(results: dict) -> str:
 
 def collect_by_suite(all_results: list[dict]) -> dict[str, dict]:
     """{suite: {"seeds": goal seeds, "methods": {name: {goal_seed: cd}}, "traces": {oracle: {goal_seed:
-    best cost so far (m): the prior's best (NaN without one), then after each iteration}}}}, merged over files.
+    best cost so far (m): the prior's best (NaN without one), then after each iteration}}, "per_grip":
+    {name: {goal_seed: cd before the first grip and after each}}}}, merged over files.
 
     Merging never mixes two things under one name: a suite's files must share the physics, a method
     name must mean the same settings in every file, and a goal measured twice must measure the same;
@@ -115,7 +118,7 @@ def collect_by_suite(all_results: list[dict]) -> dict[str, dict]:
     origin: dict[tuple, str] = {}  # (suite, method, goal seed) -> file
     for res in all_results:
         name, src = suite_name(res), source(res)
-        entry = suites.setdefault(name, {"seeds": set(), "methods": {}, "traces": {}})
+        entry = suites.setdefault(name, {"seeds": set(), "methods": {}, "traces": {}, "per_grip": {}})
         entry["seeds"] |= set(res["goal_set"]["seeds"])
         physics = {k: {f: x for f, x in v.items() if f not in _NOT_PHYSICS}
                    for k, v in res.get("config", {}).items() if k in PHYSICS_KEYS}
@@ -145,6 +148,8 @@ def collect_by_suite(all_results: list[dict]) -> dict[str, dict]:
                                      f"{g[METRIC]:.6f} in {src}, with the same settings: pass one of the two")
                 values[g["seed"]] = g[METRIC]
                 origin[name, method, g["seed"]] = src
+                if f"{METRIC}_per_grip" in g:  # the distance before the first grip and after each one
+                    entry["per_grip"].setdefault(method, {})[g["seed"]] = np.asarray(g[f"{METRIC}_per_grip"], float)
                 if "cem_costs" in g:  # position 0: the prior's best (NaN without one), then iteration 1, 2 ...
                     start = np.nan if g.get("prior_cost") is None else g["prior_cost"]
                     entry["traces"].setdefault(method, {})[g["seed"]] = np.fmin.accumulate([start, *g["cem_costs"]])
@@ -263,19 +268,84 @@ def per_goal_table(suites: dict[str, dict]) -> str:
     return "\n".join(out)
 
 
+def _figure(panels: int):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, panels, figsize=(6 * panels, 4.5), squeeze=False, constrained_layout=True)
+    return plt, fig, axes[0]
+
+
+def _save(plt, fig, axes, path: Path) -> Path:
+    for ax in axes:
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def grip_curves(suite: dict) -> dict[str, np.ndarray]:
+    """{configuration: (runs, grips + 1)}: per run, the mean distance over the goals after 0, 1, ... grips
+    over no-op's mean on the same goals (1 at grip 0: every rollout starts from the cube no-op keeps). The
+    goals are those no-op and every run of the configuration have; a configuration's runs execute as many
+    grips (one method name is one set of settings, --mpc_grips included)."""
+    noop, per_grip = suite["methods"].get("noop", {}), suite["per_grip"]
+    curves = {}
+    for cfg, runs in sorted(config_runs(suite["methods"]).items()):
+        runs = [r for r in runs if r in per_grip]
+        goals = sorted(set(noop).intersection(*(per_grip[r] for r in runs))) if runs else []
+        if goals:
+            ref = np.mean([noop[g] for g in goals])
+            curves[cfg] = np.stack([np.mean([per_grip[r][g] for g in goals], axis=0) / ref for r in runs])
+    return curves
+
+
+def per_grip_table(suites: dict[str, dict]) -> str:
+    """Per suite: each configuration's distance / no-op after each grip, mean ± std over runs."""
+    out = []
+    for name, suite in suites.items():
+        curves = grip_curves(suite)
+        if not curves:
+            continue
+        width = max(c.shape[1] for c in curves.values())
+        out += [f"### suite {name}: Chamfer / no-op after each grip", "",
+                "| configuration | runs | " + " | ".join(f"grip {k}" for k in range(1, width)) + " |",
+                "|---|---|" + "---|" * (width - 1)]
+        for cfg, c in curves.items():
+            cells = [_fmt(c[:, k]) if k < c.shape[1] else "-" for k in range(1, width)]
+            out.append(f"| {cfg} | {len(c)} | " + " | ".join(cells) + " |")
+        out.append("")
+    return "\n".join(out)
+
+
+def plot_grip_curves(suites: dict[str, dict], path: Path) -> Path | None:
+    """grip_curves as lines, one panel per suite, ± std over runs as a band; no-op is the line at 1."""
+    curves = {n: c for n, s in suites.items() if (c := grip_curves(s))}
+    if not curves:
+        return None
+    plt, fig, axes = _figure(len(curves))
+    for ax, (name, by_cfg) in zip(axes, curves.items(), strict=True):
+        for cfg, c in by_cfg.items():
+            x, mean, std = np.arange(c.shape[1]), c.mean(0), c.std(0)
+            (line,) = ax.plot(x, mean, "o-", ms=3, label=f"{cfg} ({len(c)})")
+            ax.fill_between(x, mean - std, mean + std, color=line.get_color(), alpha=0.15)
+        ax.axhline(1.0, color="k", ls="--", lw=0.8, label="noop")
+        ax.set(title=name, xlabel="grips executed", ylabel="Chamfer (mean-L2) / no-op")
+    return _save(plt, fig, axes, path)
+
+
 def plot_traces(suites: dict[str, dict], path: Path) -> Path | None:
     """Per suite: each oracle's best cost so far / noop per CEM iteration (0 = the prior's best, when it
     scored one), a line per goal; each configuration's mean distance / noop on that goal at the right."""
     suites = {n: s for n, s in suites.items() if s["traces"] and "noop" in s["methods"]}
     if not suites:
         return None
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, len(suites), figsize=(6 * len(suites), 4.5), squeeze=False, constrained_layout=True)
-    for ax, (name, suite) in zip(axes[0], suites.items(), strict=True):
+    plt, fig, axes = _figure(len(suites))
+    for ax, (name, suite) in zip(axes, suites.items(), strict=True):
         m, colours = suite["methods"], plt.rcParams["axes.prop_cycle"].by_key()["color"]
         configs = sorted(config_runs(m).items())
         goals = sorted({g for t in suite["traces"].values() for g in t} & set(m["noop"]))
@@ -292,12 +362,7 @@ def plot_traces(suites: dict[str, dict], path: Path) -> Path | None:
                             label=cfg if k == 0 else None)
         ax.set(title=f"{name}: {len(goals)} goals", xlabel="CEM iteration (0: the prior's best; markers: models)",
                ylabel="Chamfer (mean-L2) / no-op")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, axes, path)
 
 
 def from_oracle_bound(data: dict) -> list[dict]:
@@ -336,6 +401,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("results", nargs="+", metavar="RESULTS_JSON", help="deform-eval results.json or oracle_bound.py JSON")
     ap.add_argument("--per_goal", action="store_true", help="also a table per goal of every goal an oracle ran on")
     ap.add_argument("--plot", metavar="PNG", help="draw the oracles' best cost per CEM iteration beside the models'")
+    ap.add_argument("--per_grip", action="store_true", help="also a table per suite of each configuration's "
+                    "distance / no-op after each grip executed")
+    ap.add_argument("--per_grip_plot", metavar="PNG", help="draw those per-grip curves")
     a = ap.parse_args(sys.argv[1:] if argv is None else argv)
     results = []
     for p in map(Path, a.results):
@@ -350,6 +418,12 @@ def main(argv: list[str] | None = None) -> None:
     print(quality_table(suites))
     if a.per_goal:
         print(per_goal_table(suites))
+    if a.per_grip:
+        print(per_grip_table(suites))
+    if a.per_grip_plot:
+        done = plot_grip_curves(suites, Path(a.per_grip_plot))
+        print(f"wrote {done}" if done else
+              f"--per_grip_plot {a.per_grip_plot}: no per-grip distances with no-op on their goals")
     if a.plot:
         done = plot_traces(suites, Path(a.plot))
         print(f"wrote {done}" if done else f"--plot {a.plot}: no oracle with a per-iteration trace and no-op on its goals")

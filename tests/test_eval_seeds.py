@@ -171,3 +171,32 @@ def test_planner_seeds_are_more_runs_of_one_configuration(tmp_path):
     with contextlib.redirect_stdout(io.StringIO()) as out:  # one planner seed: as before
         quality_main(files[::2])
     assert any(line.startswith("| deform_wm[learned]+gd@run | 2 |") for line in out.getvalue().splitlines())
+
+
+def test_per_grip_curves_are_each_runs_mean_over_noop(tmp_path):
+    """--per_grip: per configuration, the mean over the goals of the distance after each grip over no-op's
+    mean on those goals, mean ± std over its runs (not the quality table's ratio of the final distance);
+    --per_grip_plot draws it as a PNG."""
+    seeds = [4_000_000, 4_000_001]
+
+    def write(name, method, per_grip):
+        path = tmp_path / f"{name}.json"
+        per_goal = [{"seed": s, "chamfer_l2": g[-1], "chamfer_l2_per_grip": g} for s, g in zip(seeds, per_grip, strict=True)]
+        path.write_text(json.dumps({
+            "config": {"mpc": True}, "goal_set": {"seeds": seeds, "min_grips": 4, "max_grips": 6, "suite": "ood"},
+            "methods": {"noop": {"kind": "noop",
+                                 "per_goal": [{"seed": s, "chamfer_l2": c} for s, c in zip(seeds, (0.04, 0.02))]},
+                        method: {"kind": "policy", "checkpoint": method, "cem": {"samples": 16}, "per_goal": per_goal}}}))
+        return str(path)
+
+    files = [write("a", "deform_wm[learned]+mpc@run_s0", [[0.04, 0.03, 0.02], [0.02, 0.02, 0.01]]),
+             write("b", "deform_wm[learned]+mpc@run_s1", [[0.04, 0.03, 0.03], [0.02, 0.01, 0.03]])]
+    png = tmp_path / "grips.png"
+    with contextlib.redirect_stdout(io.StringIO()) as out:
+        quality_main([*files, "--per_grip", f"--per_grip_plot={png}"])
+    lines = out.getvalue().splitlines()
+    table = lines[lines.index("### suite ood: Chamfer / no-op after each grip") :]
+    assert table[2:5] == ["| configuration | runs | grip 1 | grip 2 |", "|---|---|---|---|",
+                          # no-op's mean 0.03; grip 1: (0.03 + 0.02) / 2 / 0.03 = 0.833 and (0.03 + 0.01) / 2 / 0.03 = 0.667
+                          "| deform_wm[learned]+mpc@run | 2 | 0.750 ± 0.083 | 0.750 ± 0.250 |"]
+    assert png.stat().st_size > 10_000 and png.read_bytes()[:4] == b"\x89PNG"
