@@ -47,7 +47,8 @@
 # planner seeds 0 and 1 (keep0gd20ps0 / ps1, keep4gd20ps1b) and MPC from the history with all goals in one CEM call
 # per grip (gd20mpchb; session 44, measured in session 45, and at planner seed 1: gd20mpchbps1); MPC from the history
 # executing 6 grips toward the ood goals, each replan 3 ahead at most (gd20mpchbg6: --mpc_grips=6; session 46), and
-# both again on g6d4px196 (session 47: training seeds 0 and 1 were run).
+# both again on g6d4px196 (session 47: training seeds 0 and 1 were run); open loop and MPC at 6 grips scored by every
+# predicted frame instead of the last (sum: --plan.cost=sum; session 48).
 # ~4 h of one core per configuration on this 2-core CPU. Results: $OUT/quality.md
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -257,6 +258,10 @@ evaluate g6d4px196 g6d4px196p100keep4gd20_prior $P6G --plan.keep_elites=4 --plan
   --plan.label=prior100keep4gd20  # deeper episodes, open loop: against d4px196p50keep4gd20_prior; session 47
 evaluate_ood g6d4px196 g6d4px196p100keep4gd20mpchbg6_prior $P6G --plan.keep_elites=4 --plan.grad_steps=20 --plan.grad_lr=0.02 \
   --mpc=true --mpc_history=true --mpc_grips=6 --plan.label=prior100keep4gd20_mpchb_g6  # against the two rows above
+evaluate d4px196 d4px196p50keep4gd20sum_prior $P50 --plan.keep_elites=4 --plan.grad_steps=20 --plan.grad_lr=0.02 \
+  --plan.cost=sum --plan.label=prior50keep4gd20sum  # every step's cost, open loop: against d4px196p50keep4gd20_prior
+evaluate_ood d4px196 d4px196p50keep4gd20summpchbg6_prior $P50 --plan.keep_elites=4 --plan.grad_steps=20 --plan.grad_lr=0.02 \
+  --plan.cost=sum --mpc=true --mpc_history=true --mpc_grips=6 --plan.label=prior50keep4gd20sum_mpchb_g6  # vs ...mpchbg6
 for mpc in false true; do  # the same without the steps, ood only: is MPC's ood loss the shrinking horizon? session 42
   evaluate_ood d4px196 d4px196p50keep4gd0mpc${mpc}_prior $P50 --plan.keep_elites=4 --plan.grad_steps=0 --mpc=$mpc \
     --plan.label=prior50keep4gd0mpc$mpc
@@ -346,3 +351,6 @@ $BIN/python -m eval.quality "$OUT"/eval_baselines/*/results.json \
   | tee "$OUT/quality_mpc_steps.md"  # session 42
 $BIN/python -m eval.quality "$OUT"/eval_baselines/*/results.json \
   "$OUT"/eval_d4px196p50keep4gd20{,mpc,mpch,mpchw,ps1}_prior/*/results.json | tee "$OUT/quality_mpc_history.md"  # session 43
+$BIN/python -m eval.quality "$OUT"/eval_baselines/*/results.json \
+  "$OUT"/eval_d4px196p50keep4gd20{,sum,mpchbg6,summpchbg6}_prior/*/results.json --per_grip \
+  --per_grip_plot "$OUT/per_grip_cost.png" | tee "$OUT/quality_cost_sum.md"  # session 48
