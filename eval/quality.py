@@ -304,13 +304,10 @@ def grip_curves(suite: dict) -> dict[str, np.ndarray]:
     return curves
 
 
-def per_grip_table(suites: dict[str, dict]) -> str:
+def per_grip_table(grip_curves_by_suite: dict[str, dict[str, np.ndarray]]) -> str:
     """Per suite: each configuration's distance / no-op after each grip, mean ± std over runs."""
     out = []
-    for name, suite in suites.items():
-        curves = grip_curves(suite)
-        if not curves:
-            continue
+    for name, curves in grip_curves_by_suite.items():
         width = max(c.shape[1] for c in curves.values())
         out += [f"### suite {name}: Chamfer / no-op after each grip", "",
                 "| configuration | runs | " + " | ".join(f"grip {k}" for k in range(1, width)) + " |",
@@ -322,13 +319,12 @@ def per_grip_table(suites: dict[str, dict]) -> str:
     return "\n".join(out)
 
 
-def plot_grip_curves(suites: dict[str, dict], path: Path) -> Path | None:
+def plot_grip_curves(grip_curves_by_suite: dict[str, dict[str, np.ndarray]], path: Path) -> Path | None:
     """grip_curves as lines, one panel per suite, ± std over runs as a band; no-op is the line at 1."""
-    curves = {n: c for n, s in suites.items() if (c := grip_curves(s))}
-    if not curves:
+    if not grip_curves_by_suite:
         return None
-    plt, fig, axes = _figure(len(curves))
-    for ax, (name, by_cfg) in zip(axes, curves.items(), strict=True):
+    plt, fig, axes = _figure(len(grip_curves_by_suite))
+    for ax, (name, by_cfg) in zip(axes, grip_curves_by_suite.items(), strict=True):
         for cfg, c in by_cfg.items():
             x, mean, std = np.arange(c.shape[1]), c.mean(0), c.std(0)
             (line,) = ax.plot(x, mean, "o-", ms=3, label=f"{cfg} ({len(c)})")
@@ -418,10 +414,11 @@ def main(argv: list[str] | None = None) -> None:
     print(quality_table(suites))
     if a.per_goal:
         print(per_goal_table(suites))
+    curves = {n: c for n, s in suites.items() if (c := grip_curves(s))}  # {suite: grip_curves}, for both
     if a.per_grip:
-        print(per_grip_table(suites))
+        print(per_grip_table(curves))
     if a.per_grip_plot:
-        done = plot_grip_curves(suites, Path(a.per_grip_plot))
+        done = plot_grip_curves(curves, Path(a.per_grip_plot))
         print(f"wrote {done}" if done else
               f"--per_grip_plot {a.per_grip_plot}: no per-grip distances with no-op on their goals")
     if a.plot:
