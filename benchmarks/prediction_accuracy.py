@@ -1,15 +1,19 @@
-"""How much of what a grip changes does a checkpoint predict? On the dataset's val episodes,
+"""How much of what a grip changes does a checkpoint predict? On the dataset's val episodes (or train's),
 the latent MSE of the "nothing changes" predictor (z_t+1 = z_t) against the model's one-step
 prediction (real history) and its open-loop rollout from the untouched cube (the way CEM uses
 it), with latents averaged over k x k patch windows as the planner's cost does
 (policy.cem_cost_pool). Ratio 1.0: the model predicts nothing; 0.0: it predicts everything.
 
     .venv/bin/python benchmarks/prediction_accuracy.py DATASET_ROOT CHECKPOINT [CHECKPOINT ...] [--per_grip] [--plot PNG]
+        [--split train]
     e.g. outputs/paper/plasticine_grips outputs/paper/train/learned_seed0
 
 --per_grip also prints the ratios of each grip of the episodes (grip t: the transition from the
 shape after t - 1 grips), and --plot draws them per checkpoint: on episodes with more grips than
-the training data's (deform-export --grips=6), how the model does on shapes it never saw grip.
+the training data's (deform-export --grips=6), how the model does on shapes it never saw grip;
+with the mean costs per episode too, since a ratio alone hides whether the error or the change moved.
+--split train measures the episodes the model was trained on: an error as high there as on val is
+underfitting (more fitting helps), not a generalisation gap (more data helps).
 """
 
 import argparse
@@ -27,9 +31,9 @@ POOLS = (1, 2)
 KINDS = ("no-change", "one-step", "open-loop")
 
 
-def val_episodes(root: Path) -> list[tuple[torch.Tensor, torch.Tensor]]:
-    """(images (F, 3, h, w), actions (F - 1, 4)) per val episode; the last frame's action is padding."""
-    ds = LeRobotDataset("local/prediction_accuracy", root=root, episodes=split_episodes(root, "val"))
+def episode_frames(root: Path, split: str = "val") -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """(images (F, 3, h, w), actions (F - 1, 4)) per episode of the split; the last frame's action is padding."""
+    ds = LeRobotDataset("local/prediction_accuracy", root=root, episodes=split_episodes(root, split))
     frames: dict[int, list] = {}
     for i in range(len(ds)):
         s = ds[i]
@@ -55,7 +59,7 @@ def grip_costs(policy: DeformWMPolicy, episodes) -> tuple[dict[int, np.ndarray],
     return sums, counts
 
 
-def plot(path: Path, ratios: dict[str, np.ndarray], root: Path) -> None:
+def plot(path: Path, ratios: dict[str, np.ndarray], root: Path, split: str = "val") -> None:
     """One line per checkpoint and kind: ratio to no-change against the grip index (pool 2, the planner's)."""
     import matplotlib
     matplotlib.use("Agg")
@@ -68,7 +72,7 @@ def plot(path: Path, ratios: dict[str, np.ndarray], root: Path) -> None:
         ax.plot(grips, r[:, 1], "--s", color=f"C{i}", label=f"{name} open-loop")
     ax.axhline(1.0, color="grey", lw=0.8)
     ax.set(xlabel="grip of the val episode", ylabel="latent MSE / no-change (pool 2)",
-           title=f"prediction error per grip: {root.name} val")
+           title=f"prediction error per grip: {root.name} {split}")
     ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
@@ -81,9 +85,11 @@ def main() -> None:
     ap.add_argument("runs", nargs="+", help="training runs or pretrained_model folders")
     ap.add_argument("--per_grip", action="store_true", help="also the ratios of each grip index")
     ap.add_argument("--plot", type=Path, default=None, help="PNG of the per-grip ratios (pool 2)")
+    ap.add_argument("--split", choices=("val", "train"), default="val",
+                    help="the episodes measured: train's against val's tells underfitting from a generalisation gap")
     args = ap.parse_args()
-    episodes = val_episodes(args.root)
-    print(f"{len(episodes)} val episodes of {args.root}")
+    episodes = episode_frames(args.root, args.split)
+    print(f"{len(episodes)} {args.split} episodes of {args.root}")
     ratios = {}
     for run in args.runs:
         policy = DeformWMPolicy.from_pretrained(resolve_checkpoint(run)).eval()
@@ -98,8 +104,11 @@ def main() -> None:
         if args.per_grip or args.plot:
             print(f"{name:<28} pool 2 per grip (episodes): " + "; ".join(
                 f"{t + 1} ({int(counts[t])}): one-step {a:.2f}, open-loop {b:.2f}" for t, (a, b) in enumerate(r)))
+            mean = sums[2] / counts[:, None]
+            print(f"{name:<28} pool 2 per grip, mean cost per episode: " + "; ".join(
+                f"{t + 1}: no-change {c:.4f}, one-step {a:.4f}, open-loop {b:.4f}" for t, (c, a, b) in enumerate(mean)))
     if args.plot:
-        plot(args.plot, ratios, args.root)
+        plot(args.plot, ratios, args.root, args.split)
 
 
 if __name__ == "__main__":

@@ -362,7 +362,8 @@ def test_plan_prior_for_a_checkpoint_reads_the_dataset_its_train_config_names(ti
 
 
 def test_prediction_accuracy_per_grip(tmp_path):
-    """benchmarks/prediction_accuracy.py's per-grip sums: one count per val episode at each grip, the no-change cost
+    """benchmarks/prediction_accuracy.py's per-grip sums: one count per val episode at each grip (--split train: the
+    train split's episodes instead), the no-change cost
     of grip t is that of frame t-1 against frame t, and at grip 1 the one-step prediction is the open loop's (both
     from the real cube) while later ones are not (real history against fed-back predictions); the PNG is written."""
     import importlib.util
@@ -377,8 +378,10 @@ def test_prediction_accuracy_per_grip(tmp_path):
     bench = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(bench)
     root = write_synthetic_grip_dataset(tmp_path / "grips3", repo_id="local/grips3", episodes=3, val_episodes=2, grips=3)
-    episodes = bench.val_episodes(root)
+    episodes = bench.episode_frames(root)
     assert [(len(images), len(actions)) for images, actions in episodes] == [(4, 3), (4, 3)]
+    train = bench.episode_frames(root, split="train")  # episode 0 only: the splits are disjoint
+    assert len(train) == 1 and not any(torch.equal(train[0][1], actions) for _, actions in episodes)
     torch.manual_seed(0)
     policy = DeformWMPolicy(tiny_config()).eval()
     sums, counts = bench.grip_costs(policy, episodes)
