@@ -26,6 +26,8 @@
 #           CEM and 4 kept with its own 490 (session 32); d500d4px196st2450 the same trained 2450 steps (1.25
 #           epochs, as d500px196e10's 2450 without copies), 4 kept with the 50 unmoved proposals and classic CEM
 #           with its own 490 (session 33)
+#   d4px196lr1e3 d4px196 trained at peak lr 1e-3 instead of 5e-4 (MODEL pins 5e-4 for every other row), 750 steps;
+#           open loop on the study's goals and the fresh ones (session 49)
 #   g6d4px196 d4px196 on data6g's 25 train episodes of 6 grips + their 7 moved copies each (still 150 simulated grips =
 #           7.7 min), 750 steps; open loop and MPC from the history at 6 grips with data6g's 100 windows (session 47)
 #   and, with base's and px196's checkpoints, CEM 64 x 30 (--plan.label=c64x30) and the elite mean
@@ -56,7 +58,7 @@ export HF_HUB_OFFLINE=1 SVT_LOG=1 OMP_NUM_THREADS=1
 OUT=${QUALITY_OUT:-outputs/planning_quality}
 BIN=.venv/bin
 SIM="--sim.n_particles=3000 --sim.grid_size=48"
-MODEL="--policy.depth=3 --policy.width=192 --policy.n_heads=3 --policy.mlp_dim=768 --policy.encoder_input_size=112 --policy.cem_prior=false --policy.cem_keep_elites=0 --policy.cem_grad_steps=0"
+MODEL="--policy.depth=3 --policy.width=192 --policy.n_heads=3 --policy.mlp_dim=768 --policy.encoder_input_size=112 --policy.cem_prior=false --policy.cem_keep_elites=0 --policy.cem_grad_steps=0 --policy.optimizer_lr=5e-4"
 P50="--plan.prior=true --plan.prior_dataset=$OUT/data60"  # propose the 50 unmoved windows (d4 rows)
 WIDE="--policy.width=384 --policy.n_heads=6 --policy.mlp_dim=1536"  # d4w384: the paper's width at depth 3
 mkdir -p "$OUT"
@@ -120,6 +122,7 @@ for s in 0 1 2; do
   train d4px196st1500 $s "$OUT/data60_d4" --policy.encoder_input_size=196 --epochs=7.5 --save_freq=500
   train d4px196st3000 $s "$OUT/data60_d4" --policy.encoder_input_size=196 --epochs=15 --save_freq=1000
   train d4ms $s "$OUT/data60_d4" --policy.encoder_input_size=196 --epochs=3.75 --policy.multistep_weight=1.0
+  train d4px196lr1e3 $s "$OUT/data60_d4" --policy.encoder_input_size=196 --epochs=3.75 --policy.optimizer_lr=1e-3
   train d4w384 $s "$OUT/data60_d4" --policy.encoder_input_size=196 --epochs=3.75 $WIDE
   train d4w384st1500 $s "$OUT/data60_d4" --policy.encoder_input_size=196 --epochs=7.5 --save_freq=500 $WIDE
   train d500d4px196st1500 $s "$OUT/data500_d4" --policy.encoder_input_size=196 --steps=1500 --save_freq=500
@@ -219,6 +222,8 @@ for gd in 0 20; do
   fresh d500d4px196st2450 d500d4px196st2450keep4gd$gd $P50 --plan.keep_elites=4 --plan.grad_steps=$gd --plan.grad_lr=0.02 \
     --plan.label=prior50keep4gd$gd
 done
+fresh d4px196lr1e3 d4px196lr1e3p50keep4gd20 $P50 --plan.keep_elites=4 --plan.grad_steps=20 --plan.grad_lr=0.02 \
+  --plan.label=prior50keep4gd20lr1e3  # against fresh_d4px196p50keep4gd20; session 49
 for name in d4px196 d500d4px196st2450; do  # 40 steps on the fresh goals; the 50-episode model also on the study's
   fresh $name ${name}keep4gd40 $P50 --plan.keep_elites=4 --plan.grad_steps=40 --plan.grad_lr=0.02 --plan.label=prior50keep4gd40
 done
@@ -262,6 +267,8 @@ evaluate d4px196 d4px196p50keep4gd20sum_prior $P50 --plan.keep_elites=4 --plan.g
   --plan.cost=sum --plan.label=prior50keep4gd20sum  # every step's cost, open loop: against d4px196p50keep4gd20_prior
 evaluate_ood d4px196 d4px196p50keep4gd20summpchbg6_prior $P50 --plan.keep_elites=4 --plan.grad_steps=20 --plan.grad_lr=0.02 \
   --plan.cost=sum --mpc=true --mpc_history=true --mpc_grips=6 --plan.label=prior50keep4gd20sum_mpchb_g6  # vs ...mpchbg6
+evaluate d4px196lr1e3 d4px196lr1e3p50keep4gd20_prior $P50 --plan.keep_elites=4 --plan.grad_steps=20 --plan.grad_lr=0.02 \
+  --plan.label=prior50keep4gd20lr1e3  # peak lr 1e-3 in training: against d4px196p50keep4gd20_prior; session 49
 for mpc in false true; do  # the same without the steps, ood only: is MPC's ood loss the shrinking horizon? session 42
   evaluate_ood d4px196 d4px196p50keep4gd0mpc${mpc}_prior $P50 --plan.keep_elites=4 --plan.grad_steps=0 --mpc=$mpc \
     --plan.label=prior50keep4gd0mpc$mpc
@@ -354,3 +361,5 @@ $BIN/python -m eval.quality "$OUT"/eval_baselines/*/results.json \
 $BIN/python -m eval.quality "$OUT"/eval_baselines/*/results.json \
   "$OUT"/eval_d4px196p50keep4gd20{,sum,mpchbg6,summpchbg6}_prior/*/results.json --per_grip \
   --per_grip_plot "$OUT/per_grip_cost.png" | tee "$OUT/quality_cost_sum.md"  # session 48
+$BIN/python -m eval.quality "$OUT"/eval_baselines/*/results.json "$OUT"/eval_d4px196{,lr1e3}p50keep4gd20_prior/*/results.json \
+  | tee "$OUT/quality_lr1e3.md"  # session 49; on the fresh goals: quality_fresh.md (fresh_d4px196lr1e3p50keep4gd20)
