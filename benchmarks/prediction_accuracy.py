@@ -12,8 +12,9 @@ it), with latents averaged over k x k patch windows as the planner's cost does
 shape after t - 1 grips), and --plot draws them per checkpoint: on episodes with more grips than
 the training data's (deform-export --grips=6), how the model does on shapes it never saw grip;
 with the mean costs per episode too, since a ratio alone hides whether the error or the change moved.
---split train measures the episodes the model was trained on: an error as high there as on val is
-underfitting (more fitting helps), not a generalisation gap (more data helps).
+--split train measures the episodes the model was trained on: an error as high there as on val says
+the model has not fit even the grips it saw; one far lower there, a generalisation gap (session 49: a faster
+schedule fit the train grips a little more and the val ones no better).
 """
 
 import argparse
