@@ -72,7 +72,7 @@ def plot(path: Path, ratios: dict[str, np.ndarray], root: Path, split: str = "va
         ax.plot(grips, r[:, 0], "-o", color=f"C{i}", label=f"{name} one-step")
         ax.plot(grips, r[:, 1], "--s", color=f"C{i}", label=f"{name} open-loop")
     ax.axhline(1.0, color="grey", lw=0.8)
-    ax.set(xlabel="grip of the val episode", ylabel="latent MSE / no-change (pool 2)",
+    ax.set(xlabel=f"grip of the {split} episode", ylabel="latent MSE / no-change (pool 2)",
            title=f"prediction error per grip: {root.name} {split}")
     ax.legend(fontsize=7)
     fig.tight_layout()

@@ -414,7 +414,8 @@ def main(argv: list[str] | None = None) -> None:
     print(quality_table(suites))
     if a.per_goal:
         print(per_goal_table(suites))
-    curves = {n: c for n, s in suites.items() if (c := grip_curves(s))}  # {suite: grip_curves}, for both
+    # {suite: grip_curves} once for both flags, and only when asked: the plain table never needs them
+    curves = {n: c for n, s in suites.items() if (c := grip_curves(s))} if a.per_grip or a.per_grip_plot else {}
     if a.per_grip:
         print(per_grip_table(curves))
     if a.per_grip_plot:
