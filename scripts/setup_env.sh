@@ -29,6 +29,18 @@ for cand in python3.12 "$(pyenv root 2>/dev/null)"/versions/3.12*/bin/python3.12
 done
 [ -n "$PY" ] || { echo "error: Python 3.12 not found (LeRobot 0.6.1 needs it); install it, e.g. 'pyenv install 3.12'" >&2; exit 1; }
 
+# A new venv takes ~6.6 GB (torch's CUDA build): check the disk first, so that a full disk fails here
+# with a clear message instead of in the middle of pip (CI once stopped with "No space left on device").
+need_gb=${DEFORM_WM_MIN_FREE_GB:-9}
+if ! ls -d .venv/lib/python3.12/site-packages/torch >/dev/null 2>&1; then
+  free_gb=$(df -Pk . | awk 'NR == 2 {print int($4 / 1048576)}')
+  if [ "$free_gb" -lt "$need_gb" ]; then
+    echo "error: $(pwd) has $free_gb GB free; the virtualenv (.venv, torch's CUDA build) needs about $need_gb GB." >&2
+    echo "       Free some space (old clones' .venv folders are the usual culprits) and run make again." >&2
+    exit 1
+  fi
+fi
+
 [ -x .venv/bin/python ] || "$PY" -m venv .venv
 .venv/bin/python -m pip install -q --upgrade pip
 .venv/bin/python -m pip install -q -e ".[test,distributed]"

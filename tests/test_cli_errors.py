@@ -172,3 +172,15 @@ def test_deform_eval_user_errors_are_one_line(tmp_path):
     assert in_process_error("deform-eval", run_cli, [*ev, "--grip.x_range=[0.3,0.4]"]).startswith(
         "deform-eval: error: --grip.x_range=[0.3, 0.4] never reaches the material")
     assert not (tmp_path / "out").exists()
+
+
+def test_setup_env_refuses_a_full_disk_before_pip(tmp_path):
+    """A new venv on a disk without room fails at once, naming the folder and the space, and creates
+    nothing (CI once stopped in the middle of pip with "No space left on device")."""
+    (tmp_path / "scripts").mkdir()
+    shutil.copy(Path(__file__).parents[1] / "scripts" / "setup_env.sh", tmp_path / "scripts")
+    proc = subprocess.run(["bash", str(tmp_path / "scripts" / "setup_env.sh")], capture_output=True, text=True,
+                          timeout=120, env={**ENV, "DEFORM_WM_MIN_FREE_GB": "1000000"})
+    assert proc.returncode == 1, proc.stdout + proc.stderr
+    assert f"error: {tmp_path} has" in proc.stderr and "needs about 1000000 GB" in proc.stderr, proc.stderr
+    assert not (tmp_path / ".venv").exists()
