@@ -32,6 +32,16 @@ from eval.settings import load_settings
 from policies.deform_wm.modeling_deform_wm import DeformWMPolicy
 
 
+def method_for_run(methods, name: str) -> str:
+    """The results.json method that evaluated run NAME: "<method>@NAME" when one evaluation planned with several
+    runs, else its one world-model method, "deform_wm[...]" with any --plan.label after it."""
+    matches = ([k for k in methods if k.endswith("@" + name)]
+               or [k for k in methods if k.startswith("deform_wm[") and "@" not in k])
+    if len(matches) != 1:
+        raise ValueError(f"{len(matches)} methods for run {name} ({matches or list(methods)}): expected exactly one")
+    return matches[0]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("eval_dir", type=Path)
@@ -50,13 +60,13 @@ def main() -> None:
         name = name or Path(run).name
         policy = DeformWMPolicy.from_pretrained(str(Path(run) / "checkpoints" / "last" / "pretrained_model")).eval()
         uncertain = policy.config.uncertainty_head
-        matches = [k for k in results["methods"] if k.endswith("@" + name) or k == "deform_wm[learned]"]
-        if len(matches) != 1:
-            raise SystemExit(f"{args.eval_dir / 'results.json'}: {len(matches)} methods for run {Path(run).name} "
-                             f"({matches or list(results['methods'])}): expected exactly one")
+        try:
+            method = method_for_run(results["methods"], name)
+        except ValueError as err:
+            raise SystemExit(f"{args.eval_dir / 'results.json'}: {err}") from None
         z_start = policy.encode(start[None])  # the same start for every goal: encoded once per run
         rows = []
-        for goal, row in zip(goals.goals, results["methods"][matches[0]]["per_goal"]):
+        for goal, row in zip(goals.goals, results["methods"][method]["per_goal"]):
             z_goal = policy.encode(goal.image_224[None])
 
             def cost(actions) -> tuple[float, float]:

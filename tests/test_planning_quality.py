@@ -395,3 +395,24 @@ def test_prediction_accuracy_per_grip(tmp_path):
         assert not np.allclose(sums[k][1:, 1], sums[k][1:, 2], rtol=1e-3)
     bench.plot(tmp_path / "per_grip.png", {"tiny": sums[2][:, 1:] / sums[2][:, :1]}, root)
     assert (tmp_path / "per_grip.png").stat().st_size > 1000
+
+
+def test_latent_cost_diagnostic_finds_the_runs_method():
+    """benchmarks/latent_cost_diagnostic.py reads the method that planned with the run: "<method>@run" in an evaluation
+    of several runs, the one deform_wm method of a single run's (with or without a --plan.label: session 50's
+    labelled evaluations were refused before), and an ambiguous or missing one is an error naming the candidates."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parent.parent / "benchmarks" / "latent_cost_diagnostic.py"
+    spec = importlib.util.spec_from_file_location("latent_cost_diagnostic", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    several = {"noop": {}, "deform_wm[learned]+k4@run_s0": {}, "deform_wm[learned]+k4@run_s1": {}}
+    assert bench.method_for_run(several, "run_s1") == "deform_wm[learned]+k4@run_s1"
+    for label in ("", "+prior50keep4gd20"):
+        assert bench.method_for_run({"noop": {}, f"deform_wm[learned]{label}": {}}, "any") == f"deform_wm[learned]{label}"
+    with pytest.raises(ValueError, match="0 methods for run run_s2"):
+        bench.method_for_run(several, "run_s2")
+    with pytest.raises(ValueError, match="2 methods for run x"):
+        bench.method_for_run({"deform_wm[learned]": {}, "deform_wm[learned]+k4": {}}, "x")
