@@ -28,6 +28,8 @@
 #           with its own 490 (session 33)
 #   d4px196lr1e3 d4px196 trained at peak lr 1e-3 instead of 5e-4 (MODEL pins 5e-4 for every other row), 750 steps;
 #           open loop on the study's goals and the fresh ones (session 49)
+#   d4w384lr1e3 d4w384 trained at peak lr 1e-3, 750 steps; open loop against d4w384 with the same planner (4 kept,
+#           20 steps) on the study's goals and the fresh ones (session 50 ran training seed 0 only)
 #   g6d4px196 d4px196 on data6g's 25 train episodes of 6 grips + their 7 moved copies each (still 150 simulated grips =
 #           7.7 min), 750 steps; open loop and MPC from the history at 6 grips with data6g's 100 windows (session 47)
 #   and, with base's and px196's checkpoints, CEM 64 x 30 (--plan.label=c64x30) and the elite mean
@@ -124,6 +126,7 @@ for s in 0 1 2; do
   train d4ms $s "$OUT/data60_d4" --policy.encoder_input_size=196 --epochs=3.75 --policy.multistep_weight=1.0
   train d4px196lr1e3 $s "$OUT/data60_d4" --policy.encoder_input_size=196 --epochs=3.75 --policy.optimizer_lr=1e-3
   train d4w384 $s "$OUT/data60_d4" --policy.encoder_input_size=196 --epochs=3.75 $WIDE
+  train d4w384lr1e3 $s "$OUT/data60_d4" --policy.encoder_input_size=196 --epochs=3.75 $WIDE --policy.optimizer_lr=1e-3
   train d4w384st1500 $s "$OUT/data60_d4" --policy.encoder_input_size=196 --epochs=7.5 --save_freq=500 $WIDE
   train d500d4px196st1500 $s "$OUT/data500_d4" --policy.encoder_input_size=196 --steps=1500 --save_freq=500
   train d500d4px196st2450 $s "$OUT/data500_d4" --policy.encoder_input_size=196 --steps=2450 --save_freq=500
@@ -224,6 +227,10 @@ for gd in 0 20; do
 done
 fresh d4px196lr1e3 d4px196lr1e3p50keep4gd20 $P50 --plan.keep_elites=4 --plan.grad_steps=20 --plan.grad_lr=0.02 \
   --plan.label=prior50keep4gd20lr1e3  # against fresh_d4px196p50keep4gd20; session 49
+for name in d4w384 d4w384lr1e3; do  # the same pair at the paper's width; session 50
+  fresh $name ${name}p50keep4gd20 $P50 --plan.keep_elites=4 --plan.grad_steps=20 --plan.grad_lr=0.02 \
+    --plan.label=prior50keep4gd20$name
+done
 for name in d4px196 d500d4px196st2450; do  # 40 steps on the fresh goals; the 50-episode model also on the study's
   fresh $name ${name}keep4gd40 $P50 --plan.keep_elites=4 --plan.grad_steps=40 --plan.grad_lr=0.02 --plan.label=prior50keep4gd40
 done
@@ -269,6 +276,10 @@ evaluate_ood d4px196 d4px196p50keep4gd20summpchbg6_prior $P50 --plan.keep_elites
   --plan.cost=sum --mpc=true --mpc_history=true --mpc_grips=6 --plan.label=prior50keep4gd20sum_mpchb_g6  # vs ...mpchbg6
 evaluate d4px196lr1e3 d4px196lr1e3p50keep4gd20_prior $P50 --plan.keep_elites=4 --plan.grad_steps=20 --plan.grad_lr=0.02 \
   --plan.label=prior50keep4gd20lr1e3  # peak lr 1e-3 in training: against d4px196p50keep4gd20_prior; session 49
+for name in d4w384 d4w384lr1e3; do  # the same pair at the paper's width; session 50
+  evaluate $name ${name}p50keep4gd20_prior $P50 --plan.keep_elites=4 --plan.grad_steps=20 --plan.grad_lr=0.02 \
+    --plan.label=prior50keep4gd20$name
+done
 for mpc in false true; do  # the same without the steps, ood only: is MPC's ood loss the shrinking horizon? session 42
   evaluate_ood d4px196 d4px196p50keep4gd0mpc${mpc}_prior $P50 --plan.keep_elites=4 --plan.grad_steps=0 --mpc=$mpc \
     --plan.label=prior50keep4gd0mpc$mpc
@@ -363,3 +374,5 @@ $BIN/python -m eval.quality "$OUT"/eval_baselines/*/results.json \
   --per_grip_plot "$OUT/per_grip_cost.png" | tee "$OUT/quality_cost_sum.md"  # session 48
 $BIN/python -m eval.quality "$OUT"/eval_baselines/*/results.json "$OUT"/eval_d4px196{,lr1e3}p50keep4gd20_prior/*/results.json \
   | tee "$OUT/quality_lr1e3.md"  # session 49; on the fresh goals: quality_fresh.md (fresh_d4px196lr1e3p50keep4gd20)
+$BIN/python -m eval.quality "$OUT"/eval_baselines/*/results.json "$OUT"/eval_d4w384{,lr1e3}p50keep4gd20_prior/*/results.json \
+  | tee "$OUT/quality_w384lr1e3.md"  # session 50
