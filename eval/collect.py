@@ -31,6 +31,7 @@ import numpy as np
 
 from deform_dataset.append import append_episodes, format_ranges, interaction, parse_ranges  # noqa: F401 (eval.collect's API)
 from deform_dataset.export import SIM_META, ExportConfig, episode_file, write_datasets
+from eval.evaluate import PlanArgs, check_plan_args
 from eval.goals import COLLECT_SEED_BASE, GOAL_SEED_BASE, GoalSet, make_goal_set
 from eval.settings import config_from_dict
 
@@ -63,6 +64,9 @@ class CollectConfig:
     dataset: CollectDataset = field(default_factory=CollectDataset)
     goals: CollectGoals = field(default_factory=CollectGoals)
     plan_seed: int = 0
+    # deform-eval's planner overrides (--plan.prior, --plan.keep_elites, --plan.grad_steps, ...), so the
+    # plans collected are the ones an evaluation with the same flags executes; None: the checkpoint's.
+    plan: PlanArgs = field(default_factory=PlanArgs)
     overwrite: bool = False
 
     def validate(self) -> None:
@@ -75,6 +79,10 @@ class CollectConfig:
         if self.goals.seed_base < COLLECT_SEED_BASE or self.goals.seed_base + self.goals.num > GOAL_SEED_BASE:
             raise ValueError(f"--goals.seed_base={self.goals.seed_base} with --goals.num={self.goals.num}: collection seeds "
                              f"must lie in [{COLLECT_SEED_BASE}, {GOAL_SEED_BASE}), below every evaluation seed")
+        check_plan_args(self.plan)
+        if self.plan.joint or self.plan.label or self.plan.seed:
+            raise ValueError("--plan.joint / --plan.label / --plan.seed: deform-collect plans with one checkpoint "
+                             "and its planner seed is --plan_seed")
         if not 1 <= self.goals.min_grips <= self.goals.max_grips:
             raise ValueError(f"--goals.min_grips={self.goals.min_grips}, --goals.max_grips={self.goals.max_grips}: "
                              f"expected 1 <= min <= max")
@@ -85,7 +93,7 @@ def collect(cfg: CollectConfig) -> dict:
 
     from deform_dataset.episodes import simulate_episode
     from deform_dataset.sim import PlasticineSim
-    from eval.evaluate import resolve_checkpoint
+    from eval.evaluate import apply_plan_args, planner_settings, resolve_checkpoint
     from policies.deform_wm.modeling_deform_wm import DeformWMPolicy
 
     cfg.validate()
@@ -98,9 +106,10 @@ def collect(cfg: CollectConfig) -> dict:
     export_cfg = config_from_dict(ExportConfig, {k: v for k, v in meta["export"].items()}, f"{src / SIM_META}: export")
     ckpt = resolve_checkpoint(cfg.policy.path)
     policy = DeformWMPolicy.from_pretrained(ckpt).to(cfg.policy.device).eval()
+    apply_plan_args(policy, ckpt, cfg.plan)
     policy.config.seed = cfg.plan_seed
     torch.manual_seed(cfg.plan_seed)
-    horizon = policy.config.horizon
+    horizon = cfg.plan.horizon or policy.config.horizon
 
     staging = out.with_name(f".{out.name}.staging")
     if staging.exists():
@@ -136,7 +145,8 @@ def collect(cfg: CollectConfig) -> dict:
                            "val_episodes": 0, "grips": horizon, "frames": False})
     write_datasets(part, staging / "episodes", staging / "collected", None)
     provenance = {"checkpoint": str(ckpt), "goal_seeds": [x.seed for x in goal_set.goals],
-                  "goal_grips": [len(x.actions) for x in goal_set.goals], "plan_seed": cfg.plan_seed}
+                  "goal_grips": [len(x.actions) for x in goal_set.goals], "plan_seed": cfg.plan_seed,
+                  "planner": planner_settings(policy.config, horizon, cfg.policy.device)}
     summary = append_episodes(src, staging / "collected", out, provenance, cfg.dataset.repo_id)
     shutil.rmtree(staging)
     return summary

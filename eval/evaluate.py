@@ -240,7 +240,24 @@ def _at_least(flag: str, value, low: int = 1) -> None:
 
 def check_numeric_flags(args: EvalConfig) -> None:
     """Range checks of the overrides that are not a simulator setting (those: SimConfig.validate)."""
-    p = args.plan
+    check_plan_args(args.plan)
+    _at_least("--random.draws", args.random.draws)
+    _at_least("--mpc_grips", args.mpc_grips)
+    _at_least("--rerun_max_points", args.rerun_max_points)
+    _at_least("--goals.num", args.goals.num)
+    _at_least("--goals.min_grips", args.goals.min_grips)
+    _at_least("--goals.seed_base", args.goals.seed_base, 0)
+    if args.plan.joint and len(split_policy_paths(args)) < 2:
+        raise ValueError(f"--plan.joint=true needs at least 2 --policy.path checkpoints, got "
+                         f"{len(split_policy_paths(args))}")
+    args.oracle.validate()
+    spec = args.goals.resolved(args.plan.horizon or DEFAULT_HORIZON)
+    if spec["max_grips"] < spec["min_grips"]:
+        raise ValueError(f"--goals.max_grips={spec['max_grips']}: expected >= goals.min_grips={spec['min_grips']}")
+
+
+def check_plan_args(p: PlanArgs) -> None:
+    """Range checks of the --plan.* overrides, before any checkpoint is read."""
     for name in ("horizon", "samples", "elites", "cost_pool", "cost_levels"):
         _at_least(f"--plan.{name}", getattr(p, name))
     _at_least("--plan.iterations", p.iterations, 0)
@@ -253,12 +270,6 @@ def check_numeric_flags(args: EvalConfig) -> None:
     if p.iterations == 0 and (p.prior is False or p.pick == "mean"):
         raise ValueError(f"--plan.iterations=0 with --plan.prior={p.prior} --plan.pick={p.pick}: 0 iterations "
                          f"executes the prior's best-ranked proposal, so it needs the prior and pick=best")
-    _at_least("--random.draws", args.random.draws)
-    _at_least("--mpc_grips", args.mpc_grips)
-    _at_least("--rerun_max_points", args.rerun_max_points)
-    _at_least("--goals.num", args.goals.num)
-    _at_least("--goals.min_grips", args.goals.min_grips)
-    _at_least("--goals.seed_base", args.goals.seed_base, 0)
     if p.label and not re.fullmatch(r"[A-Za-z0-9_.-]+", p.label):
         raise ValueError(f"--plan.label={p.label!r}: expected letters, digits, '_', '.' or '-' only")
     if p.bf16 is not None and str(p.bf16).lower() not in BF16_CHOICES:  # draccus reads true as 'True'
@@ -282,18 +293,9 @@ def check_numeric_flags(args: EvalConfig) -> None:
                          "noise >= 0 and draws >= 1")
     if p.grad_starts is not None and p.grad_starts < 1:
         raise ValueError(f"--plan.grad_starts={p.grad_starts}: expected >= 1 (CEM's plan and the next best elites)")
-    if p.joint and len(split_policy_paths(args)) < 2:
-        raise ValueError(f"--plan.joint=true needs at least 2 --policy.path checkpoints, got "
-                         f"{len(split_policy_paths(args))}")
-    args.oracle.validate()
-    spec = args.goals.resolved(args.plan.horizon or DEFAULT_HORIZON)
-    if spec["max_grips"] < spec["min_grips"]:
-        raise ValueError(f"--goals.max_grips={spec['max_grips']}: expected >= goals.min_grips={spec['min_grips']}")
 
 
 def load_policy(ckpt: Path, args: EvalConfig):
-    import torch
-
     from policies.deform_wm.files import check_safetensors
     from policies.deform_wm.modeling_deform_wm import DeformWMPolicy
     from policies.deform_wm.simulator_meta import CHECKPOINT_SIM_FILE
@@ -306,7 +308,15 @@ def load_policy(ckpt: Path, args: EvalConfig):
             f"(checkpoints from before it was copied there): copy the training dataset's meta/deform_sim.json "
             f"to {ckpt / CHECKPOINT_SIM_FILE}")
     policy.to(args.policy.device).eval()
-    c, p = policy.config, args.plan
+    return apply_plan_args(policy, ckpt, args.plan)
+
+
+def apply_plan_args(policy, ckpt: Path, p: PlanArgs):
+    """The --plan.* overrides on a loaded policy's planner (deform-eval's and deform-collect's), checked against
+    the checkpoint; seeds torch with --plan.seed."""
+    import torch
+
+    c = policy.config
     c.cem_samples = c.cem_samples if p.samples is None else p.samples
     c.cem_iterations = c.cem_iterations if p.iterations is None else p.iterations
     c.cem_elites = min(c.cem_elites if p.elites is None else p.elites, c.cem_samples)

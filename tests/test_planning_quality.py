@@ -252,6 +252,7 @@ def test_collect_appends_executed_plans_as_lerobot_episodes_training_reads(tiny_
     from lerobot.datasets import LeRobotDataset, LeRobotDatasetMetadata
 
     from eval.collect import CollectConfig, CollectDataset, CollectGoals, CollectPolicy, collect
+    from eval.evaluate import PlanArgs
 
     root, repo_id = tiny_real_export
     meta = LeRobotDatasetMetadata(repo_id, root=root)
@@ -260,14 +261,23 @@ def test_collect_appends_executed_plans_as_lerobot_episodes_training_reads(tiny_
     ckpt = tmp_path / "ckpt"
     policy.save_pretrained(ckpt)
     out = tmp_path / "r1"
-    summary = collect(CollectConfig(output_root=str(out), policy=CollectPolicy(path=str(ckpt)),
-                                    dataset=CollectDataset(root=str(root)), goals=CollectGoals(num=2, min_grips=2, max_grips=3)))
+    args = dict(output_root=str(out), policy=CollectPolicy(path=str(ckpt)), dataset=CollectDataset(root=str(root)),
+                goals=CollectGoals(num=2, min_grips=2, max_grips=3))
+    for bad, match in ((PlanArgs(grad_steps=-1), "--plan.grad_steps=-1"), (PlanArgs(seed=1), "--plan_seed"),
+                       (PlanArgs(keep_elites=9), r"--plan.keep_elites=9: expected 0..elites=2")):
+        with pytest.raises(ValueError, match=match):
+            collect(CollectConfig(**args, plan=bad))
+    assert not out.exists()  # refused before anything was written
+    # deform-eval's planner flags: the plans collected are the ones an evaluation with them executes
+    summary = collect(CollectConfig(**args, plan=PlanArgs(iterations=1, keep_elites=1, grad_steps=1)))
     info = json.loads((out / "meta" / "info.json").read_text())
     assert summary["collected"] == 2 and summary["episodes"] == 6
     assert info["total_episodes"] == 6 and info["splits"] == {"train": "0:3,4:6", "val": "3:4"}
     sim_meta = json.loads((out / "meta" / "deform_sim.json").read_text())
     assert sim_meta["interaction"]["train_grips"] == 3 * 2 + 2 * 2
     assert all(s >= 500_000 for s in sim_meta["collected"]["rounds"][0]["goal_seeds"])
+    planner = sim_meta["collected"]["rounds"][0]["planner"]
+    assert (planner["iterations"], planner["keep_elites"], planner["grad_steps"]) == (1, 1, 1)
     ds = LeRobotDataset("local/r1", root=out, delta_timestamps={"observation.images.top": [-1, 0, 1], "action": [-1, 0]})
     assert len(ds) == 6 * 3
     src = LeRobotDataset(repo_id, root=root)
