@@ -131,8 +131,13 @@ def collect(cfg: CollectConfig) -> dict:
     from deform_dataset.render import downsample
 
     start = downsample(sim.render(), export_cfg.render.out_size)
-    actions, _ = policy.plan(np.stack([start] * len(goal_set)), np.stack([x.image_224 for x in goal_set.goals]),
-                             horizon)
+    # One batched CEM call for every goal (as deform-eval's open loop): minutes with no progress bar of its own.
+    print(f"deform-collect: planning {len(goal_set)} goals in one CEM call ({policy.config.cem_samples} samples x "
+          f"{policy.config.cem_iterations} iterations, {policy.config.cem_grad_steps} gradient steps)...",
+          file=sys.stderr, flush=True)
+    actions, info = policy.plan(np.stack([start] * len(goal_set)), np.stack([x.image_224 for x in goal_set.goals]),
+                                horizon)
+    print(f"deform-collect: planned in {info['plan_time_s']:.0f} s", file=sys.stderr, flush=True)
     from tqdm import tqdm
 
     for k, goal in enumerate(tqdm(goal_set.goals, desc="executing plans", unit="ep")):

@@ -245,7 +245,7 @@ def test_oracle_lands_far_closer_than_noop_and_reports_the_executed_cost():
         OracleArgs(prior="/nowhere").validate()
 
 
-def test_collect_appends_executed_plans_as_lerobot_episodes_training_reads(tiny_real_export, tmp_path):
+def test_collect_appends_executed_plans_as_lerobot_episodes_training_reads(tiny_real_export, tmp_path, capsys):
     import json
 
     import numpy as np
@@ -270,6 +270,7 @@ def test_collect_appends_executed_plans_as_lerobot_episodes_training_reads(tiny_
     assert not out.exists()  # refused before anything was written
     # deform-eval's planner flags: the plans collected are the ones an evaluation with them executes
     summary = collect(CollectConfig(**args, plan=PlanArgs(iterations=1, keep_elites=1, grad_steps=1)))
+    assert "planning 2 goals in one CEM call (8 samples x 1 iterations, 1 gradient steps)" in capsys.readouterr().err
     info = json.loads((out / "meta" / "info.json").read_text())
     assert summary["collected"] == 2 and summary["episodes"] == 6
     assert info["total_episodes"] == 6 and info["splits"] == {"train": "0:3,4:6", "val": "3:4"}
