@@ -7,6 +7,7 @@ it), with latents averaged over k x k patch windows as the planner's cost does
     .venv/bin/python benchmarks/prediction_accuracy.py DATASET_ROOT CHECKPOINT [CHECKPOINT ...] [--per_grip] [--plot PNG]
         [--split train]
     e.g. outputs/paper/plasticine_grips outputs/paper/train/learned_seed0
+    [--episodes 60:85]  any episodes instead of a split (e.g. deform-collect's, the planner's own grips)
 
 --per_grip also prints the ratios of each grip of the episodes (grip t: the transition from the
 shape after t - 1 grips), and --plot draws them per checkpoint: on episodes with more grips than
@@ -18,11 +19,13 @@ schedule fit the train grips a little more and the val ones no better).
 """
 
 import argparse
+import json
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from deform_dataset.append import parse_ranges
 from eval.evaluate import resolve_checkpoint
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from policies.deform_wm.modeling_deform_wm import DeformWMPolicy
@@ -32,9 +35,20 @@ POOLS = (1, 2)
 KINDS = ("no-change", "one-step", "open-loop")
 
 
-def episode_frames(root: Path, split: str = "val") -> list[tuple[torch.Tensor, torch.Tensor]]:
-    """(images (F, 3, h, w), actions (F - 1, 4)) per episode of the split; the last frame's action is padding."""
-    ds = LeRobotDataset("local/prediction_accuracy", root=root, episodes=split_episodes(root, split))
+def episode_frames(root: Path, split: str = "val", episodes: str | None = None) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """(images (F, 3, h, w), actions (F - 1, 4)) per episode of the split, or of the EPISODES ranges ("60:85,90:95")
+    instead; the last frame's action is padding."""
+    if episodes is None:
+        chosen = split_episodes(root, split)
+    else:
+        total = json.loads((root / "meta" / "info.json").read_text())["total_episodes"]
+        try:
+            chosen = parse_ranges(episodes)
+        except ValueError:
+            raise ValueError(f"--episodes={episodes!r}: expected ranges like 60:85 or 0:10,60:85") from None
+        if not chosen or min(chosen) < 0 or max(chosen) >= total:
+            raise ValueError(f"--episodes={episodes}: {root} has episodes 0..{total - 1}")
+    ds = LeRobotDataset("local/prediction_accuracy", root=root, episodes=chosen)
     frames: dict[int, list] = {}
     for i in range(len(ds)):
         s = ds[i]
@@ -72,7 +86,7 @@ def plot(path: Path, ratios: dict[str, np.ndarray], root: Path, split: str = "va
         ax.plot(grips, r[:, 0], "-o", color=f"C{i}", label=f"{name} one-step")
         ax.plot(grips, r[:, 1], "--s", color=f"C{i}", label=f"{name} open-loop")
     ax.axhline(1.0, color="grey", lw=0.8)
-    ax.set(xlabel=f"grip of the {split} episode", ylabel="latent MSE / no-change (pool 2)",
+    ax.set(xlabel=f"grip of the episode ({split})", ylabel="latent MSE / no-change (pool 2)",
            title=f"prediction error per grip: {root.name} {split}")
     ax.legend(fontsize=7)
     fig.tight_layout()
@@ -88,9 +102,13 @@ def main() -> None:
     ap.add_argument("--plot", type=Path, default=None, help="PNG of the per-grip ratios (pool 2)")
     ap.add_argument("--split", choices=("val", "train"), default="val",
                     help="the episodes measured: train's against val's tells underfitting from a generalisation gap")
+    ap.add_argument("--episodes", default=None, metavar="RANGES",
+                    help="measure these episodes instead of a split, e.g. 60:85: deform-collect's on-policy episodes "
+                         "(the planner's own grips) against as many random ones, both unseen by the checkpoint")
     args = ap.parse_args()
-    episodes = episode_frames(args.root, args.split)
-    print(f"{len(episodes)} {args.split} episodes of {args.root}")
+    episodes = episode_frames(args.root, args.split, args.episodes)
+    which = f"episodes {args.episodes}" if args.episodes else f"{args.split} episodes"
+    print(f"{len(episodes)} {which} of {args.root}")
     ratios = {}
     for run in args.runs:
         policy = DeformWMPolicy.from_pretrained(resolve_checkpoint(run)).eval()
@@ -109,7 +127,7 @@ def main() -> None:
             print(f"{name:<28} pool 2 per grip, mean cost per episode: " + "; ".join(
                 f"{t + 1}: no-change {c:.4f}, one-step {a:.4f}, open-loop {b:.4f}" for t, (c, a, b) in enumerate(mean)))
     if args.plot:
-        plot(args.plot, ratios, args.root, args.split)
+        plot(args.plot, ratios, args.root, f"episodes {args.episodes}" if args.episodes else args.split)
 
 
 if __name__ == "__main__":

@@ -393,6 +393,11 @@ def test_prediction_accuracy_per_grip(tmp_path):
     assert [(len(images), len(actions)) for images, actions in episodes] == [(4, 3), (4, 3)]
     train = bench.episode_frames(root, split="train")  # episode 0 only: the splits are disjoint
     assert len(train) == 1 and not any(torch.equal(train[0][1], actions) for _, actions in episodes)
+    chosen = bench.episode_frames(root, episodes="1:3")  # --episodes: any episodes, here the val split's
+    assert len(chosen) == 2 and all(torch.equal(a, b) for (_, a), (_, b) in zip(chosen, episodes))
+    for bad in ("2:4", "1-3"):
+        with pytest.raises(ValueError, match="--episodes="):
+            bench.episode_frames(root, episodes=bad)
     torch.manual_seed(0)
     policy = DeformWMPolicy(tiny_config()).eval()
     sums, counts = bench.grip_costs(policy, episodes)
