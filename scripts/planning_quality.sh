@@ -30,6 +30,9 @@
 #           open loop on the study's goals and the fresh ones (session 49)
 #   d4w384lr1e3 d4w384 trained at peak lr 1e-3, 750 steps; open loop against d4w384 with the same planner (4 kept,
 #           20 steps) on the study's goals and the fresh ones (session 50 ran training seed 0 only)
+#   d4op, d4ctl d4px196's recipe (750 steps) on data60 + 25 episodes planned by d4px196_s0 with today's planner
+#           (deform-collect with the rows' planner flags) and on data60 + 25 more random episodes (data85), each + its
+#           copies: the same 11.5 min; open loop on the study's goals (session 51)
 #   g6d4px196 d4px196 on data6g's 25 train episodes of 6 grips + their 7 moved copies each (still 150 simulated grips =
 #           7.7 min), 750 steps; open loop and MPC from the history at 6 grips with data6g's 100 windows (session 47)
 #   and, with base's and px196's checkpoints, CEM 64 x 30 (--plan.label=c64x30) and the elite mean
@@ -133,6 +136,18 @@ for s in 0 1 2; do
   [ -f "$OUT/data_r1_s$s/meta/info.json" ] || $BIN/deform-collect --policy.path="$OUT/train/base_s$s" \
     --dataset.root="$OUT/data60" --output_root="$OUT/data_r1_s$s" --goals.num=25
   train dagger $s "$OUT/data_r1_s$s"
+done
+# On-policy data with today's planner (session 51): d4px196_s0 plans 25 collection goals as the d4 rows are evaluated
+# (the 50-window prior, 4 kept, 20 steps); its executed plans + data60 (11.5 min) against data85 (25 random episodes
+# instead, the same 11.5 min), each with its 7 moved copies, 750 steps as d4px196
+[ -f "$OUT/data_op/meta/info.json" ] || $BIN/deform-collect --policy.path="$OUT/train/d4px196_s0" \
+  --dataset.root="$OUT/data60" --output_root="$OUT/data_op" --goals.num=25 $P50 --plan.keep_elites=4 \
+  --plan.grad_steps=20 --plan.grad_lr=0.02
+[ -f "$OUT/data_op_d4/meta/info.json" ] || $BIN/deform-augment --root="$OUT/data_op" --output_root="$OUT/data_op_d4"
+[ -f "$OUT/data85_d4/meta/info.json" ] || $BIN/deform-augment --root="$OUT/data85" --output_root="$OUT/data85_d4"
+for s in 0 1 2; do
+  train d4op $s "$OUT/data_op_d4" --policy.encoder_input_size=196 --steps=750
+  train d4ctl $s "$OUT/data85_d4" --policy.encoder_input_size=196 --steps=750
 done
 for name in base ms ctl dagger last px196 d210; do evaluate $name; done
 for name in base px196; do
@@ -280,6 +295,10 @@ for name in d4w384 d4w384lr1e3; do  # the same pair at the paper's width; sessio
   evaluate $name ${name}p50keep4gd20_prior $P50 --plan.keep_elites=4 --plan.grad_steps=20 --plan.grad_lr=0.02 \
     --plan.label=prior50keep4gd20$name
 done
+for name in d4op d4ctl; do  # on-policy data against as much random data (11.5 min each); session 51
+  evaluate $name ${name}p50keep4gd20_prior $P50 --plan.keep_elites=4 --plan.grad_steps=20 --plan.grad_lr=0.02 \
+    --plan.label=prior50keep4gd20$name
+done
 for mpc in false true; do  # the same without the steps, ood only: is MPC's ood loss the shrinking horizon? session 42
   evaluate_ood d4px196 d4px196p50keep4gd0mpc${mpc}_prior $P50 --plan.keep_elites=4 --plan.grad_steps=0 --mpc=$mpc \
     --plan.label=prior50keep4gd0mpc$mpc
@@ -376,3 +395,5 @@ $BIN/python -m eval.quality "$OUT"/eval_baselines/*/results.json "$OUT"/eval_d4p
   | tee "$OUT/quality_lr1e3.md"  # session 49; on the fresh goals: quality_fresh.md (fresh_d4px196lr1e3p50keep4gd20)
 $BIN/python -m eval.quality "$OUT"/eval_baselines/*/results.json "$OUT"/eval_d4w384{,lr1e3}p50keep4gd20_prior/*/results.json \
   | tee "$OUT/quality_w384lr1e3.md"  # session 50
+$BIN/python -m eval.quality "$OUT"/eval_baselines/*/results.json "$OUT"/eval_d4{px196,op,ctl}p50keep4gd20_prior/*/results.json \
+  | tee "$OUT/quality_onpolicy.md"  # session 51
