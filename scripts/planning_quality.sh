@@ -32,7 +32,7 @@
 #           20 steps) on the study's goals and the fresh ones (session 50 ran training seed 0 only)
 #   d4op, d4ctl d4px196's recipe (750 steps) on data60 + 25 episodes planned by d4px196_s0 with today's planner
 #           (deform-collect with the rows' planner flags) and on data60 + 25 more random episodes (data85), each + its
-#           copies: the same 11.5 min; open loop on the study's goals (session 51)
+#           copies: the same 11.5 min; open loop on the study's and the fresh goals (session 51)
 #   g6d4px196 d4px196 on data6g's 25 train episodes of 6 grips + their 7 moved copies each (still 150 simulated grips =
 #           7.7 min), 750 steps; open loop and MPC from the history at 6 grips with data6g's 100 windows (session 47)
 #   and, with base's and px196's checkpoints, CEM 64 x 30 (--plan.label=c64x30) and the elite mean
@@ -243,6 +243,10 @@ done
 fresh d4px196lr1e3 d4px196lr1e3p50keep4gd20 $P50 --plan.keep_elites=4 --plan.grad_steps=20 --plan.grad_lr=0.02 \
   --plan.label=prior50keep4gd20lr1e3  # against fresh_d4px196p50keep4gd20; session 49
 for name in d4w384 d4w384lr1e3; do  # the same pair at the paper's width; session 50
+  fresh $name ${name}p50keep4gd20 $P50 --plan.keep_elites=4 --plan.grad_steps=20 --plan.grad_lr=0.02 \
+    --plan.label=prior50keep4gd20$name
+done
+for name in d4op d4ctl; do  # on-policy data against as much random data, on the fresh goals; session 51
   fresh $name ${name}p50keep4gd20 $P50 --plan.keep_elites=4 --plan.grad_steps=20 --plan.grad_lr=0.02 \
     --plan.label=prior50keep4gd20$name
 done
