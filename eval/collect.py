@@ -23,7 +23,7 @@ import json
 import shutil
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import draccus
@@ -89,8 +89,6 @@ class CollectConfig:
 
 
 def collect(cfg: CollectConfig) -> dict:
-    import torch
-
     from deform_dataset.episodes import simulate_episode
     from deform_dataset.sim import PlasticineSim
     from eval.evaluate import apply_plan_args, planner_settings, resolve_checkpoint
@@ -106,9 +104,7 @@ def collect(cfg: CollectConfig) -> dict:
     export_cfg = config_from_dict(ExportConfig, {k: v for k, v in meta["export"].items()}, f"{src / SIM_META}: export")
     ckpt = resolve_checkpoint(cfg.policy.path)
     policy = DeformWMPolicy.from_pretrained(ckpt).to(cfg.policy.device).eval()
-    apply_plan_args(policy, ckpt, cfg.plan)
-    policy.config.seed = cfg.plan_seed
-    torch.manual_seed(cfg.plan_seed)
+    apply_plan_args(policy, ckpt, replace(cfg.plan, seed=cfg.plan_seed))  # also seeds the planner and torch
     horizon = cfg.plan.horizon or policy.config.horizon
 
     staging = out.with_name(f".{out.name}.staging")
