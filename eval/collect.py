@@ -127,12 +127,12 @@ def collect(cfg: CollectConfig) -> dict:
     from deform_dataset.render import downsample
 
     start = downsample(sim.render(), export_cfg.render.out_size)
-    # One batched CEM call for every goal (as deform-eval's open loop): minutes with no progress bar of its own.
+    # One batched CEM call for every goal (as deform-eval's open loop): minutes, so its settings go first.
     print(f"deform-collect: planning {len(goal_set)} goals in one CEM call ({policy.config.cem_samples} samples x "
           f"{policy.config.cem_iterations} iterations, {policy.config.cem_grad_steps} gradient steps)...",
           file=sys.stderr, flush=True)
     actions, info = policy.plan(np.stack([start] * len(goal_set)), np.stack([x.image_224 for x in goal_set.goals]),
-                                horizon)
+                                horizon, progress="planning")
     print(f"deform-collect: planned in {info['plan_time_s']:.0f} s", file=sys.stderr, flush=True)
     from tqdm import tqdm
 

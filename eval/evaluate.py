@@ -559,7 +559,8 @@ def plan_open_loop(policy, name, goal_set, executor, s: RunSettings) -> list[Goa
     """One batched CEM plan for all goals from the untouched cube, then execute each."""
     goals = goal_set.goals
     start = executor.start().start_image
-    acts, info = policy.plan(np.stack([start] * len(goals)), np.stack([g.image_224 for g in goals]), s.horizon)
+    acts, info = policy.plan(np.stack([start] * len(goals)), np.stack([g.image_224 for g in goals]), s.horizon,
+                             progress=f"{name}: planning {len(goals)} goals")
     share = info["plan_time_s"] / len(goals)  # one batched plan: each goal's share of its time
     rollouts = executor.run_many([(acts[k], f"{name}, goal {g.index}") for k, g in enumerate(goals)])
     runs = []
@@ -594,7 +595,8 @@ def plan_mpc(policy, name, goal_set, executor, s: RunSettings) -> list[GoalRun]:
             rest = acts[:, 1:ahead + 1]
             pad = np.broadcast_to(centre, (len(goals), ahead - rest.shape[1], len(centre)))
             replan["init_actions"] = np.concatenate([rest, pad], axis=1).astype(np.float32)
-        acts, info = policy.plan(np.stack([ro.final_image for ro in rollouts]), goal_images, ahead, **replan)
+        acts, info = policy.plan(np.stack([ro.final_image for ro in rollouts]), goal_images, ahead, **replan,
+                                 progress=f"{name}: planning grip {j + 1}/{n_grips} of {len(goals)} goals")
         for k, (g, run) in enumerate(zip(goals, runs, strict=True)):
             run.plan_time_s += info["plan_time_s"] / len(goals)  # one batched plan: each goal's share
             run.final_latent_cost = float(info["final_cost"][k])

@@ -454,6 +454,21 @@ def test_gradient_steps_lower_the_plans_cost_and_report_the_cost_they_reach():
         tiny_config(cem_grad_steps=-1)
 
 
+def test_progress_bars_count_cem_iterations_and_gradient_steps_and_change_no_plan(capsys):
+    """A batched plan takes minutes (deform-eval's open loop, deform-collect): plan(progress=...) shows
+    CEM's iterations and the gradient steps as tqdm bars, with the same plan as without them."""
+    torch.manual_seed(0)
+    policy = DeformWMPolicy(tiny_config(seed=3, plan_bf16=False, cem_iterations=3, cem_grad_steps=4)).eval()
+    cur, goal = torch.rand(2, 3, 224, 224), torch.rand(2, 3, 224, 224)
+    quiet, _ = policy.plan(cur, goal)
+    assert "planning" not in capsys.readouterr().err
+    shown, _ = policy.plan(cur, goal, progress="planning 2 goals")
+    err = capsys.readouterr().err
+    assert "planning 2 goals:   0%" in err and "0/3 [" in err, err  # leave=False: the bars clear when done
+    assert "planning 2 goals: gradient steps:   0%" in err and "0/4 [" in err, err
+    np.testing.assert_array_equal(quiet, shown)
+
+
 def test_gradient_starts_refine_each_elite_on_its_own_and_execute_the_lowest():
     """cem_grad_starts = 4: CEM's plan and its next 3 last elites descend independently (each as it would
     alone), the lowest-cost result is executed, and its cost is never above one start's."""

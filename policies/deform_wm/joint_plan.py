@@ -30,8 +30,8 @@ def check_members(policies) -> None:
 @torch.no_grad()
 @torch.inference_mode(False)  # the gradient steps need tensors autograd can save, whoever calls it
 def plan_jointly(policies, current_images, goal_images, horizon: int | None = None, *, history_images=None,
-                 history_actions=None, init_actions=None) -> tuple[np.ndarray, dict]:
-    """Like DeformWMPolicy.plan (the history and the warm start included), for B problems at once;
+                 history_actions=None, init_actions=None, progress: str | None = None) -> tuple[np.ndarray, dict]:
+    """Like DeformWMPolicy.plan (the history, the warm start and the bar included), for B problems at once;
     ``final_cost`` is the members' mean relative cost of the plan."""
     check_members(policies)
     t0 = time.perf_counter()
@@ -50,10 +50,10 @@ def plan_jointly(policies, current_images, goal_images, horizon: int | None = No
         return torch.stack([fn(candidates) / ref[:, None].to(candidates.device) for fn, ref in members]).mean(0)
 
     b = members[0][1].shape[0]
-    res = lead.run_cem(cost_fn, b, horizon, lead.warm_start_mean(init_actions, b, horizon))
+    res = lead.run_cem(cost_fn, b, horizon, lead.warm_start_mean(init_actions, b, horizon), progress)
     plan, cost = res.best_actions, res.best_cost
     if lead.config.cem_grad_steps:  # down the gradient of every member's relative cost at once
-        plan, cost = lead.refine_by_gradient(cost_fn, *lead.gradient_starts(res))
+        plan, cost = lead.refine_by_gradient(cost_fn, *lead.gradient_starts(res), progress)
     actions = lead.unnormalize_actions(plan).cpu().numpy().astype(np.float32)
     return actions, {"cem_costs": res.iteration_costs.cpu().numpy(), "final_cost": cost.cpu().numpy(),
                      "plan_time_s": time.perf_counter() - t0}

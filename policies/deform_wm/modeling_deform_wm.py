@@ -43,6 +43,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+from tqdm import tqdm
 
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION
@@ -522,8 +523,8 @@ class DeformWMPolicy(PreTrainedPolicy):
 
         return cost_fn
 
-    def run_cem(self, cost_fn, b: int, horizon: int, init_mean: Tensor | None = None):
-        """cem_plan with this policy's CEM settings, seed and prior proposals."""
+    def run_cem(self, cost_fn, b: int, horizon: int, init_mean: Tensor | None = None, progress: str | None = None):
+        """cem_plan with this policy's CEM settings, seed and prior proposals (progress: a bar's description)."""
         cfg = self.config
         gen = None
         if cfg.seed is not None:
@@ -531,24 +532,25 @@ class DeformWMPolicy(PreTrainedPolicy):
         return cem_plan(cost_fn, b, horizon, len(cfg.action_low), samples=cfg.cem_samples,
                         iterations=cfg.cem_iterations, elites=cfg.cem_elites, init_mean=init_mean,
                         init_std=cfg.cem_init_std, min_std=cfg.cem_min_std, momentum=cfg.cem_momentum,
-                        pick=cfg.cem_pick, device=self.device, generator=gen, keep_elites=cfg.kept_elites(),
+                        pick=cfg.cem_pick, device=self.device, generator=gen, keep_elites=cfg.kept_elites(), progress=progress,
                         prior=self._prior_proposals(b, horizon, init_mean) if cfg.cem_prior else None)
 
     @torch.no_grad()
     def _plan_latent(self, z_hist: Tensor, a_hist: Tensor, z_goal: Tensor, horizon: int,
-                     init_mean: Tensor | None) -> tuple[Tensor, dict]:
+                     init_mean: Tensor | None, progress: str | None = None) -> tuple[Tensor, dict]:
         """CEM for B problems at once; returns normalised plans (B, T, A) and info."""
         cost_fn = self.planning_cost(z_hist, a_hist, z_goal, horizon)
-        res = self.run_cem(cost_fn, z_hist.shape[0], horizon, init_mean)
+        res = self.run_cem(cost_fn, z_hist.shape[0], horizon, init_mean, progress)
         plan, cost = res.best_actions, res.best_cost
         if self.config.cem_grad_steps:
             with torch.inference_mode(False):  # lerobot-eval steps policies in inference mode, whose tensors
                 z_hist, a_hist, z_goal = (t.clone() for t in (z_hist, a_hist, z_goal))  # autograd cannot save
                 plan, cost = self.refine_by_gradient(self.planning_cost(z_hist, a_hist, z_goal, horizon),
-                                                     *self.gradient_starts(res))  # it copies the starts
+                                                     *self.gradient_starts(res), progress)  # it copies the starts
         return plan, {"cem_costs": res.iteration_costs, "final_cost": cost, "mean": res.mean}
 
-    def refine_by_gradient(self, cost_fn, plans: Tensor, costs: Tensor) -> tuple[Tensor, Tensor]:
+    def refine_by_gradient(self, cost_fn, plans: Tensor, costs: Tensor,
+                           progress: str | None = None) -> tuple[Tensor, Tensor]:
         """cem_grad_steps of Adam on normalised plans (B, S, T, A), each of the S starts on its own, down
         cost_fn's gradient, clipped to the action box -> per problem the lowest-cost plan seen over all
         starts and steps, the given ones included (B, T, A), and its cost (B,). With cem_grad_noise the
@@ -565,7 +567,8 @@ class DeformWMPolicy(PreTrainedPolicy):
 
         x = plans.detach().clone().requires_grad_(True)
         opt = torch.optim.Adam([x], lr=cfg.cem_grad_lr)
-        for step in range(cfg.cem_grad_steps):
+        for step in tqdm(range(cfg.cem_grad_steps), desc=progress and f"{progress}: gradient steps", unit="step",
+                         leave=False, disable=progress is None):
             with torch.enable_grad():
                 c = objective(x).float()
                 (x.grad,) = torch.autograd.grad(c.sum(), x)  # the actions' gradient only: none into the weights
@@ -656,8 +659,9 @@ class DeformWMPolicy(PreTrainedPolicy):
 
     @torch.no_grad()
     def plan(self, current_images, goal_images, horizon: int | None = None, *, history_images=None,
-             history_actions=None, init_actions=None) -> tuple[np.ndarray, dict]:
-        """Plan T grips from each current image toward its goal image (all B at once). Optional, for
+             history_actions=None, init_actions=None, progress: str | None = None) -> tuple[np.ndarray, dict]:
+        """Plan T grips from each current image toward its goal image (all B at once). ``progress``: a tqdm
+        bar with this description over CEM's iterations and the gradient steps (None: none). Optional, for
         replanning inside an episode: the frames observed and grips executed before the current image
         (``latent_history``; the model then sees what it was trained with), and ``init_actions``
         (B, T, 4) in dataset units, e.g. the previous plan's remaining grips: CEM's starting mean, and
@@ -669,7 +673,7 @@ class DeformWMPolicy(PreTrainedPolicy):
         if z_hist.shape[0] != zg.shape[0]:
             raise ValueError(f"plan: {z_hist.shape[0]} current images but {zg.shape[0]} goal images")
         init_mean = self.warm_start_mean(init_actions, zg.shape[0], horizon)
-        plan, info = self._plan_latent(z_hist, a_hist, zg, horizon, init_mean)
+        plan, info = self._plan_latent(z_hist, a_hist, zg, horizon, init_mean, progress)
         actions = self.unnormalize_actions(plan).cpu().numpy().astype(np.float32)
         return actions, {"cem_costs": info["cem_costs"].cpu().numpy(), "final_cost": info["final_cost"].cpu().numpy(),
                          "plan_time_s": time.perf_counter() - t0}

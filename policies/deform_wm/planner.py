@@ -21,6 +21,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
+from tqdm import tqdm
 
 CEM_PICKS = ("best", "mean")
 
@@ -42,8 +43,9 @@ def cem_plan(cost_fn, n_problems: int, horizon: int, action_dim: int, *, samples
              iterations: int = 20, elites: int = 4, init_mean: torch.Tensor | None = None,
              init_std: float = 1.0, min_std: float = 0.05, momentum: float = 0.0, pick: str = "best",
              device: torch.device | str = "cpu", generator: torch.Generator | None = None,
-             prior: torch.Tensor | None = None, keep_elites: int = 0) -> CEMResult:
+             prior: torch.Tensor | None = None, keep_elites: int = 0, progress: str | None = None) -> CEMResult:
     """cost_fn: (B, S, T, A) normalised actions in [-1, 1] -> (B, S) costs (lower is better).
+    progress: a tqdm bar over the iterations with this description (None: no bar).
     prior: (B, P, T, A) normalised proposals scored before the first iteration; the Gaussian starts at
     the best min(elites, P) of them. iterations=0 with a prior returns its lowest-cost proposal: the
     model only ranks sequences that were executed in the data, and never proposes one of its own."""
@@ -74,7 +76,7 @@ def cem_plan(cost_fn, n_problems: int, horizon: int, action_dim: int, *, samples
         mean = elite.mean(dim=1)
         std = (elite.std(dim=1, unbiased=False) if k > 1 else std).clamp_min(min_std)  # one proposal: init_std
         kept, kept_cost = elite[:, :keep_elites], elite_cost[:, :keep_elites].float()
-    for _ in range(iterations):
+    for _ in tqdm(range(iterations), desc=progress, unit="it", leave=False, disable=progress is None):
         noise = torch.randn((n_problems, samples, *shape[1:]), device=device, generator=generator)
         noise[:, 0] = 0.0  # sample 0 = the mean
         candidates = (mean[:, None] + std[:, None] * noise).clamp(-1.0, 1.0)
