@@ -26,6 +26,7 @@ import numpy as np
 import torch
 
 from deform_dataset.sim import PlasticineSim
+from eval.evaluate import resolve_checkpoint
 from eval.goals import GoalSet
 from eval.rollout import GripExecutor
 from eval.settings import load_settings
@@ -45,8 +46,8 @@ def method_for_run(methods, name: str) -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("eval_dir", type=Path)
-    ap.add_argument("runs", nargs="+", help="training output dirs (their checkpoints/last is loaded), "
-                    "optionally =NAME of the run whose method in results.json to read")
+    ap.add_argument("runs", nargs="+", help="training output dirs (their finished checkpoint, read as deform-eval's "
+                    "--policy.path), optionally =NAME of the run whose method in results.json to read")
     ap.add_argument("--goals", type=Path, default=None, help="goal set folder (default: EVAL_DIR/goals)")
     args = ap.parse_args()
     goals_dir = args.goals or args.eval_dir / "goals"
@@ -58,7 +59,7 @@ def main() -> None:
     for spec in args.runs:
         run, _, name = spec.partition("=")
         name = name or Path(run).name
-        policy = DeformWMPolicy.from_pretrained(str(Path(run) / "checkpoints" / "last" / "pretrained_model")).eval()
+        policy = DeformWMPolicy.from_pretrained(str(resolve_checkpoint(run))).eval()
         uncertain = policy.config.uncertainty_head
         try:
             method = method_for_run(results["methods"], name)

@@ -15,6 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
+from deform_dataset.append import parse_ranges
+
 from .simulator_meta import DATASET_SIM_FILE
 
 
@@ -26,11 +28,7 @@ def split_episodes(root: Path, split: str) -> list[int]:
     splits = json.loads(info_path.read_text()).get("splits") or {}
     if split not in splits:
         raise ValueError(f"{info_path}: no {split!r} split in 'splits'={splits}")
-    episodes = []
-    for part in str(splits[split]).split(","):
-        a, b = part.split(":")
-        episodes.extend(range(int(a), int(b)))
-    return episodes
+    return parse_ranges(splits[split])
 
 
 def derived_episodes(root: Path) -> set[int]:
