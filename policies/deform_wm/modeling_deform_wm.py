@@ -16,7 +16,8 @@ batch axis is accepted too):
         # actions: float32 numpy (B, T, 4) in dataset units (x, y, z in m, r in rad)
         # info: "cem_costs" numpy (B, iterations) best-elite latent cost per CEM iteration,
         #       "final_cost" numpy (B,) latent cost of the returned plan, "plan_time_s" float
-        # keywords for a replan: history_images (B, k, ...), history_actions (B, k, 4), init_actions (B, T, 4)
+        # keywords for a replan: history_images (B, k, ...), history_actions (B, k, 4), init_actions (B, T, 4);
+        # progress="..." shows CEM's iterations and the gradient steps as tqdm bars
     z = policy.encode(images)                       # (B, N, D) patch latents, no grad
     z_pred = policy.rollout(z_or_images, actions)   # (B, T, N, D); actions in dataset units
     policy.select_action(batch) -> (B, 4)           # batch: "observation.images.top" and
