@@ -240,7 +240,7 @@ def quality_table(suites: dict[str, dict]) -> str:
         for r in rows:
             if "by_plan_seed" in r:
                 out.append(f"\n{r['config']}, / noop per planner seed: "
-                           + "; ".join(f"{p}: {_fmt(v)} ({len(v)} runs)" for p, v in r["by_plan_seed"].items()))
+                           + "; ".join(f"{p}: {_fmt(v)} ({len(v)} run{'' if len(v) == 1 else 's'})" for p, v in r["by_plan_seed"].items()))
         out.append("")
     return "\n".join(out)
 

@@ -167,7 +167,10 @@ def test_planner_seeds_are_more_runs_of_one_configuration(tmp_path):
         "deform_wm[learned]+gd@run, / noop per planner seed: 0: 0.510 ± 0.010 (2 runs); 1: 0.550 ± 0.010 (2 runs)"]
     with contextlib.redirect_stdout(io.StringIO()) as out:  # not every training x planner pair
         quality_main(files[:3])
-    assert any(line.startswith("| deform_wm[learned]+gd@run | 3 (2 trained, 2 planner) |") for line in out.getvalue().splitlines())
+    lines = out.getvalue().splitlines()
+    assert any(line.startswith("| deform_wm[learned]+gd@run | 3 (2 trained, 2 planner) |") for line in lines)
+    assert [line for line in lines if "per planner seed" in line] == [  # planner seed 1: (0.024 + 0.03) / 2 / 0.05
+        "deform_wm[learned]+gd@run, / noop per planner seed: 0: 0.510 ± 0.010 (2 runs); 1: 0.540 (1 run)"]
     with contextlib.redirect_stdout(io.StringIO()) as out:  # one planner seed: as before
         quality_main(files[::2])
     assert any(line.startswith("| deform_wm[learned]+gd@run | 2 |") for line in out.getvalue().splitlines())
