@@ -15,8 +15,6 @@ from pathlib import Path
 
 import numpy as np
 
-from deform_dataset.append import parse_ranges
-
 from .simulator_meta import DATASET_SIM_FILE
 
 
@@ -28,7 +26,11 @@ def split_episodes(root: Path, split: str) -> list[int]:
     splits = json.loads(info_path.read_text()).get("splits") or {}
     if split not in splits:
         raise ValueError(f"{info_path}: no {split!r} split in 'splits'={splits}")
-    return parse_ranges(splits[split])
+    episodes = []  # deform_dataset.append.parse_ranges' notation, parsed here: the policy loads without deform_dataset
+    for part in str(splits[split]).split(","):
+        a, b = part.split(":")
+        episodes.extend(range(int(a), int(b)))
+    return episodes
 
 
 def derived_episodes(root: Path) -> set[int]:
