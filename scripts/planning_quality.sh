@@ -32,7 +32,10 @@
 #           20 steps) on the study's goals and the fresh ones (session 50 ran training seed 0 only)
 #   d4op, d4ctl d4px196's recipe (750 steps) on data60 + 25 episodes planned by d4px196_s0 with today's planner
 #           (deform-collect with the rows' planner flags) and on data60 + 25 more random episodes (data85), each + its
-#           copies: the same 11.5 min; open loop on the study's and the fresh goals (session 51)
+#           copies: the same 11.5 min; open loop on the study's and the fresh goals (session 51; seed 2 in session 52)
+#   data_op2, data_ctlp d4op_s0 and d4ctl_s0 each plan the same 25 new collection goals as evaluated, appended to
+#           their own data (data_op2 is DAgger's second round, 15.4 min); every d4op / d4ctl seed's prediction error
+#           on both sets of new plans (session 52; not trained on)
 #   g6d4px196 d4px196 on data6g's 25 train episodes of 6 grips + their 7 moved copies each (still 150 simulated grips =
 #           7.7 min), 750 steps; open loop and MPC from the history at 6 grips with data6g's 100 windows (session 47)
 #   and, with base's and px196's checkpoints, CEM 64 x 30 (--plan.label=c64x30) and the elite mean
@@ -148,6 +151,12 @@ done
 for s in 0 1 2; do
   train d4op $s "$OUT/data_op_d4" --policy.encoder_input_size=196 --steps=750
   train d4ctl $s "$OUT/data85_d4" --policy.encoder_input_size=196 --steps=750
+done
+for pair in d4op:data_op:data_op2 d4ctl:data85:data_ctlp; do  # each model's own plans of 25 new goals; session 52
+  IFS=: read -r name src dst <<< "$pair"
+  [ -f "$OUT/$dst/meta/info.json" ] || $BIN/deform-collect --policy.path="$OUT/train/${name}_s0" \
+    --dataset.root="$OUT/$src" --output_root="$OUT/$dst" --goals.num=25 --goals.seed_base=500025 $P50 \
+    --plan.keep_elites=4 --plan.grad_steps=20 --plan.grad_lr=0.02
 done
 for name in base ms ctl dagger last px196 d210; do evaluate $name; done
 for name in base px196; do
@@ -329,13 +338,29 @@ done
 # the model or the search? The model's latent cost of no-op, the goal's true grips and the executed plan
 for pair in px196:px196_prior d210px196:d210px196_prior d500px196:d500px196_prior d500px196:d500px196_prior_c64x30 \
     d500px196e10:d500px196e10_prior px196e30:px196e30_prior d4px196:d4px196_prior \
-    d4px196st3000:d4px196st3000_prior d4w384:d4w384_prior d4w384st1500:d4w384st1500_prior; do  # run:evaluation
+    d4px196st3000:d4px196st3000_prior d4w384:d4w384_prior d4w384st1500:d4w384st1500_prior \
+    d4op:d4opp50keep4gd20_prior d4ctl:d4ctlp50keep4gd20_prior; do  # run:evaluation
   name=${pair%%:*} tag=${pair##*:}
   for suite in in_horizon ood; do
     $BIN/python benchmarks/latent_cost_diagnostic.py "$OUT/eval_$tag/$suite" "$OUT/train/${name}_s"{0,1,2} \
       --goals "$OUT/eval_baselines/$suite/goals" | tee "$OUT/diagnostic_${tag}_$suite.md"
   done
 done
+# Is the model right where its planner goes? The open-loop error on unseen planned episodes against unseen random ones:
+# d4px196 on d4px196_s0's plans (data_op) and 25 random episodes (data85), session 51; d4op / d4ctl on their own
+# seed 0's plans of 25 new goals (data_op2, data_ctlp), session 52
+M="$OUT/train/d4px196_s0 $OUT/train/d4px196_s1 $OUT/train/d4px196_s2"
+for data in data_op data85; do
+  $BIN/python benchmarks/prediction_accuracy.py "$OUT/$data" $M --episodes 60:85 --per_grip \
+    --plot "$OUT/prediction_$data.png" | tee "$OUT/prediction_$data.md"
+done
+M=$(echo "$OUT"/train/d4{op,ctl}_s{0,1,2})
+for data in data_op2 data_ctlp; do
+  $BIN/python benchmarks/prediction_accuracy.py "$OUT/$data" $M --episodes 85:110 --per_grip \
+    --plot "$OUT/prediction_$data.png" | tee "$OUT/prediction_$data.md"
+done
+$BIN/python benchmarks/prediction_accuracy.py "$OUT/data60" $M --split val --per_grip \
+  | tee "$OUT/prediction_data60_val_d4opctl.md"  # random episodes neither saw (data60's val split)
 # The physics oracle (16 x 5 on the first 5 goals of each suite; 16 x 20 on 2 in-horizon goals) and
 # the precision curve: ~4 min per goal at 16 x 5 and ~20 min at 16 x 20 here (2 threads, 16 scenes).
 # Classic CEM (--keep_elites 0), as measured: the oracle keeps every elite by default since 2026-12-20.
