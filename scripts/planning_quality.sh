@@ -36,6 +36,9 @@
 #   data_op2, data_ctlp d4op_s0 and d4ctl_s0 each plan the same 25 new collection goals as evaluated, appended to
 #           their own data (data_op2 is DAgger's second round, 15.4 min); every d4op / d4ctl seed's prediction error
 #           on both sets of new plans (session 52; not trained on)
+#   d4op2, d4c110 DAgger's second round: d4px196's recipe on data_op2 (data_op + d4op_s0's 25 plans) and on data110
+#           (data85 + 25 more random episodes, seeds 85-109), each + its copies: the same 15.4 min; open loop on the
+#           study's and the fresh goals (session 53 ran training seeds 0-1)
 #   g6d4px196 d4px196 on data6g's 25 train episodes of 6 grips + their 7 moved copies each (still 150 simulated grips =
 #           7.7 min), 750 steps; open loop and MPC from the history at 6 grips with data6g's 100 windows (session 47)
 #   and, with base's and px196's checkpoints, CEM 64 x 30 (--plan.label=c64x30) and the elite mean
@@ -89,6 +92,10 @@ mkdir -p "$OUT"
 [ -f "$OUT/data500_d4/meta/info.json" ] || $BIN/deform-augment --root="$OUT/data500" --output_root="$OUT/data500_d4"
 [ -f "$OUT/data85/meta/info.json" ] || $BIN/python -c "from eval.collect import append_episodes; \
   append_episodes('$OUT/data60', '$OUT/extra25', '$OUT/data85', {'offline': 'random episodes, seeds 60-84'})"
+[ -f "$OUT/extra25b/meta/info.json" ] || $BIN/deform-export --root="$OUT/extra25b" --repo_id=local/extra25b --seed=85 \
+  --episodes=25 --val_episodes=0 --frames=false $SIM  # data110's (session 53)
+[ -f "$OUT/data110/meta/info.json" ] || $BIN/python -c "from eval.collect import append_episodes; \
+  append_episodes('$OUT/data85', '$OUT/extra25b', '$OUT/data110', {'offline': 'random episodes, seeds 85-109'})"
 
 train() {  # train NAME SEED DATA [flags]
   local run="$OUT/train/$1_s$2"
@@ -157,6 +164,13 @@ for pair in d4op:data_op:data_op2 d4ctl:data85:data_ctlp; do  # each model's own
   [ -f "$OUT/$dst/meta/info.json" ] || $BIN/deform-collect --policy.path="$OUT/train/${name}_s0" \
     --dataset.root="$OUT/$src" --output_root="$OUT/$dst" --goals.num=25 --goals.seed_base=500025 $P50 \
     --plan.keep_elites=4 --plan.grad_steps=20 --plan.grad_lr=0.02
+done
+# DAgger's second round against as much random data (15.4 min each), the same recipe; session 53
+[ -f "$OUT/data_op2_d4/meta/info.json" ] || $BIN/deform-augment --root="$OUT/data_op2" --output_root="$OUT/data_op2_d4"
+[ -f "$OUT/data110_d4/meta/info.json" ] || $BIN/deform-augment --root="$OUT/data110" --output_root="$OUT/data110_d4"
+for s in 0 1 2; do
+  train d4op2 $s "$OUT/data_op2_d4" --policy.encoder_input_size=196 --steps=750
+  train d4c110 $s "$OUT/data110_d4" --policy.encoder_input_size=196 --steps=750
 done
 for name in base ms ctl dagger last px196 d210; do evaluate $name; done
 for name in base px196; do
@@ -255,7 +269,7 @@ for name in d4w384 d4w384lr1e3; do  # the same pair at the paper's width; sessio
   fresh $name ${name}p50keep4gd20 $P50 --plan.keep_elites=4 --plan.grad_steps=20 --plan.grad_lr=0.02 \
     --plan.label=prior50keep4gd20$name
 done
-for name in d4op d4ctl; do  # on-policy data against as much random data, on the fresh goals; session 51
+for name in d4op d4ctl d4op2 d4c110; do  # on-policy data against as much random data, fresh goals; sessions 51, 53
   fresh $name ${name}p50keep4gd20 $P50 --plan.keep_elites=4 --plan.grad_steps=20 --plan.grad_lr=0.02 \
     --plan.label=prior50keep4gd20$name
 done
@@ -308,7 +322,7 @@ for name in d4w384 d4w384lr1e3; do  # the same pair at the paper's width; sessio
   evaluate $name ${name}p50keep4gd20_prior $P50 --plan.keep_elites=4 --plan.grad_steps=20 --plan.grad_lr=0.02 \
     --plan.label=prior50keep4gd20$name
 done
-for name in d4op d4ctl; do  # on-policy data against as much random data (11.5 min each); session 51
+for name in d4op d4ctl d4op2 d4c110; do  # on-policy data against as much random data (11.5 / 15.4 min); sessions 51, 53
   evaluate $name ${name}p50keep4gd20_prior $P50 --plan.keep_elites=4 --plan.grad_steps=20 --plan.grad_lr=0.02 \
     --plan.label=prior50keep4gd20$name
 done
@@ -426,3 +440,5 @@ $BIN/python -m eval.quality "$OUT"/eval_baselines/*/results.json "$OUT"/eval_d4w
   | tee "$OUT/quality_w384lr1e3.md"  # session 50
 $BIN/python -m eval.quality "$OUT"/eval_baselines/*/results.json "$OUT"/eval_d4{px196,op,ctl}p50keep4gd20_prior/*/results.json \
   | tee "$OUT/quality_onpolicy.md"  # session 51
+$BIN/python -m eval.quality "$OUT"/eval_baselines/*/results.json \
+  "$OUT"/eval_d4{px196,op,ctl,op2,c110}p50keep4gd20_prior/*/results.json | tee "$OUT/quality_onpolicy2.md"  # session 53
