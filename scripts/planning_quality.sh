@@ -155,10 +155,11 @@ done
   --plan.grad_steps=20 --plan.grad_lr=0.02
 [ -f "$OUT/data_op_d4/meta/info.json" ] || $BIN/deform-augment --root="$OUT/data_op" --output_root="$OUT/data_op_d4"
 [ -f "$OUT/data85_d4/meta/info.json" ] || $BIN/deform-augment --root="$OUT/data85" --output_root="$OUT/data85_d4"
-for s in 0 1 2; do
-  train d4op $s "$OUT/data_op_d4" --policy.encoder_input_size=196 --steps=750
-  train d4ctl $s "$OUT/data85_d4" --policy.encoder_input_size=196 --steps=750
-done
+train_onpolicy() {  # train_onpolicy NAME DATA: d4px196's recipe (196 px, 750 steps), the 3 seeds
+  for s in 0 1 2; do train "$1" $s "$2" --policy.encoder_input_size=196 --steps=750; done
+}
+train_onpolicy d4op "$OUT/data_op_d4"
+train_onpolicy d4ctl "$OUT/data85_d4"
 for pair in d4op:data_op:data_op2 d4ctl:data85:data_ctlp; do  # each model's own plans of 25 new goals; session 52
   IFS=: read -r name src dst <<< "$pair"
   [ -f "$OUT/$dst/meta/info.json" ] || $BIN/deform-collect --policy.path="$OUT/train/${name}_s0" \
@@ -168,10 +169,8 @@ done
 # DAgger's second round against as much random data (15.4 min each), the same recipe; session 53
 [ -f "$OUT/data_op2_d4/meta/info.json" ] || $BIN/deform-augment --root="$OUT/data_op2" --output_root="$OUT/data_op2_d4"
 [ -f "$OUT/data110_d4/meta/info.json" ] || $BIN/deform-augment --root="$OUT/data110" --output_root="$OUT/data110_d4"
-for s in 0 1 2; do
-  train d4op2 $s "$OUT/data_op2_d4" --policy.encoder_input_size=196 --steps=750
-  train d4c110 $s "$OUT/data110_d4" --policy.encoder_input_size=196 --steps=750
-done
+train_onpolicy d4op2 "$OUT/data_op2_d4"
+train_onpolicy d4c110 "$OUT/data110_d4"
 for name in base ms ctl dagger last px196 d210; do evaluate $name; done
 for name in base px196; do
   evaluate $name ${name}_c64x30 --plan.samples=64 --plan.iterations=30 --plan.elites=16 --plan.label=c64x30
@@ -353,7 +352,8 @@ done
 for pair in px196:px196_prior d210px196:d210px196_prior d500px196:d500px196_prior d500px196:d500px196_prior_c64x30 \
     d500px196e10:d500px196e10_prior px196e30:px196e30_prior d4px196:d4px196_prior \
     d4px196st3000:d4px196st3000_prior d4w384:d4w384_prior d4w384st1500:d4w384st1500_prior \
-    d4op:d4opp50keep4gd20_prior d4ctl:d4ctlp50keep4gd20_prior; do  # run:evaluation
+    d4op:d4opp50keep4gd20_prior d4ctl:d4ctlp50keep4gd20_prior d4op2:d4op2p50keep4gd20_prior \
+    d4c110:d4c110p50keep4gd20_prior; do  # run:evaluation
   name=${pair%%:*} tag=${pair##*:}
   for suite in in_horizon ood; do
     $BIN/python benchmarks/latent_cost_diagnostic.py "$OUT/eval_$tag/$suite" "$OUT/train/${name}_s"{0,1,2} \
@@ -375,6 +375,11 @@ for data in data_op2 data_ctlp; do
 done
 $BIN/python benchmarks/prediction_accuracy.py "$OUT/data60" $M --split val --per_grip \
   | tee "$OUT/prediction_data60_val_d4opctl.md"  # random episodes neither saw (data60's val split)
+M=$(echo "$OUT"/train/d4{op2,c110}_s{0,1,2})  # session 53: on d4ctl_s0's plans, which neither saw, and on random grips
+$BIN/python benchmarks/prediction_accuracy.py "$OUT/data_ctlp" $M --episodes 85:110 --per_grip \
+  --plot "$OUT/prediction_data_ctlp_d4op2c110.png" | tee "$OUT/prediction_data_ctlp_d4op2c110.md"
+$BIN/python benchmarks/prediction_accuracy.py "$OUT/data60" $M --split val --per_grip \
+  | tee "$OUT/prediction_data60_val_d4op2c110.md"
 # The physics oracle (16 x 5 on the first 5 goals of each suite; 16 x 20 on 2 in-horizon goals) and
 # the precision curve: ~4 min per goal at 16 x 5 and ~20 min at 16 x 20 here (2 threads, 16 scenes).
 # Classic CEM (--keep_elites 0), as measured: the oracle keeps every elite by default since 2026-12-20.
