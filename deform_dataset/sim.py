@@ -93,15 +93,26 @@ def init_taichi(arch: str = "cpu", num_threads: int | None = None) -> None:
 
 @ti.func
 def jacobi_rotation(S, V, p: ti.template(), q: ti.template()):
-    """One exact Jacobi rotation zeroing S[p, q] (Golub & Van Loan's sym.schur2)."""
-    G = ti.Matrix.identity(ti.f32, 3)
+    """One exact Jacobi rotation zeroing S[p, q] (Golub & Van Loan's sym.schur2) of a symmetric S.
+
+    Only rows and columns p and q change: written out, it is a third of the 3x3 products' work.
+    """
+    r = ti.static(3 - p - q)
     apq = S[p, q]
-    if ti.abs(apq) > 1e-20:
+    if ti.abs(apq) > 1e-7 * (ti.abs(S[p, p]) + ti.abs(S[q, q])):  # ~ float32 resolution of the diagonal
         tau = (S[q, q] - S[p, p]) / (2 * apq)
         t = 1.0 / (tau + ti.sqrt(1 + tau * tau)) if tau >= 0 else -1.0 / (-tau + ti.sqrt(1 + tau * tau))
         c = 1.0 / ti.sqrt(1 + t * t)
-        G[p, p], G[p, q], G[q, p], G[q, q] = c, t * c, -t * c, c
-    return G.transpose() @ S @ G, V @ G
+        s = t * c
+        srp, srq = S[r, p], S[r, q]
+        S[p, p], S[q, q] = S[p, p] - t * apq, S[q, q] + t * apq
+        S[p, q], S[q, p] = 0.0, 0.0
+        S[r, p] = S[p, r] = c * srp - s * srq
+        S[r, q] = S[q, r] = s * srp + c * srq
+        for i in ti.static(range(3)):
+            vp, vq = V[i, p], V[i, q]
+            V[i, p], V[i, q] = c * vp - s * vq, s * vp + c * vq
+    return S, V
 
 
 @ti.func
@@ -119,9 +130,12 @@ def warm_started_svd(A, V_prev):
 
     F changes little per substep, so V_prev nearly diagonalises F^T F and two Jacobi sweeps
     converge to float32 precision (reconstruction error ~6e-7, like ti.svd's 5 cold sweeps)
-    at half of ti.svd's cost, which was 60% of particle-to-grid.
+    at half of ti.svd's cost, which was 60% of particle-to-grid. A rotation whose off-diagonal
+    is already below float32 resolution is skipped: after the first sweep that is most of them
+    (one thread: ~20 % off a substep, the same accuracy; tests/test_sim.py checks it).
     """
-    S = V_prev.transpose() @ (A.transpose() @ A) @ V_prev
+    B0 = A @ V_prev  # V^T (F^T F) V as (F V)^T (F V): one product fewer
+    S = B0.transpose() @ B0
     V = V_prev
     for _ in ti.static(range(2)):
         S, V = jacobi_rotation(S, V, 0, 1)
@@ -431,13 +445,19 @@ class PlasticineSim:
                 base = ti.cast(Xp - 0.5, ti.i32)
                 fx = Xp - base
                 w = [0.5 * (1.5 - fx) ** 2, 0.75 - (fx - 1) ** 2, 0.5 * (fx - 0.5) ** 2]
-                affine, vp = self.affine[s, p], self.v[s, p]
-                for i, j, k in ti.static(ti.ndrange(3, 3, 3)):
-                    offset = ti.Vector([i, j, k])
-                    weight = w[i][0] * w[j][1] * w[k][2]
-                    node = base + offset
-                    mv = weight * (vp + affine @ ((offset - fx) * self.dx))
-                    self.grid_mm[s, node] = self.grid_mm[s, node] + ti.Vector([mv[0], mv[1], mv[2], weight])
+                # momentum / p_mass at node base + o: vp + affine (o - fx) dx = m0 + A o, summed up along i, j, k
+                A = self.affine[s, p] * self.dx
+                m0 = self.v[s, p] - A @ fx
+                a = [ti.Vector([A[0, d], A[1, d], A[2, d]]) for d in ti.static(range(3))]
+                for i in ti.static(range(3)):
+                    mi = m0 + i * a[0] if ti.static(i) else m0
+                    for j in ti.static(range(3)):
+                        mij = mi + j * a[1] if ti.static(j) else mi
+                        for k in ti.static(range(3)):
+                            m = mij + k * a[2] if ti.static(k) else mij
+                            weight = w[i][0] * w[j][1] * w[k][2]
+                            node = base + ti.Vector([i, j, k])
+                            self.grid_mm[s, node] = self.grid_mm[s, node] + weight * ti.Vector([m[0], m[1], m[2], 1.0])
 
     @ti.func
     def finger_sdf(self, q, s, f):
@@ -506,14 +526,19 @@ class PlasticineSim:
             base = ti.cast(Xp - 0.5, ti.i32)
             fx = Xp - base
             w = [0.5 * (1.5 - fx) ** 2, 0.75 - (fx - 1) ** 2, 0.5 * (fx - 0.5) ** 2]
+            # C = 4 inv_dx sum w g_v (o - fx)^T = 4 inv_dx (sum w g_v o^T - new_v fx^T): column d sums o[d] w g_v
             new_v = ti.Vector.zero(ti.f32, 3)
-            new_C = ti.Matrix.zero(ti.f32, 3, 3)
+            wgo = [ti.Vector.zero(ti.f32, 3) for _ in ti.static(range(3))]
             for i, j, k in ti.static(ti.ndrange(3, 3, 3)):
-                offset = ti.Vector([i, j, k])
-                g_v = self.grid_v[s, base + offset]
-                weight = w[i][0] * w[j][1] * w[k][2]
-                new_v += weight * g_v
-                new_C += 4 * inv_dx * weight * g_v.outer_product(offset - fx)
+                o = ti.static((i, j, k))
+                wg = w[i][0] * w[j][1] * w[k][2] * self.grid_v[s, base + ti.Vector([i, j, k])]
+                new_v += wg
+                for d in ti.static(range(3)):
+                    if ti.static(o[d] == 1):
+                        wgo[d] += wg
+                    elif ti.static(o[d] == 2):
+                        wgo[d] += 2 * wg
+            new_C = 4 * inv_dx * (ti.Matrix.cols(wgo) - new_v.outer_product(fx))
             self.v[s, p], self.C[s, p] = new_v, new_C
             self.x[s, p] += self.dt * new_v
             if ti.static(next_stress):

@@ -118,6 +118,38 @@ def test_bit_identical_across_processes_and_thread_counts():
     assert one == two
 
 
+def test_warm_started_svd_matches_float64_on_deformed_material(sim):
+    """The SVD skips the Jacobi rotations whose off-diagonal is below float32 resolution (most of
+    the second sweep): it must still reconstruct F, keep V orthonormal and give float64's singular
+    values, on material that a grip has deformed."""
+    import taichi as ti
+
+    from deform_dataset.sim import warm_started_svd
+
+    sim.reset()
+    sim.grip(GripAction(0.0, 0.0, 0.02, 0.3))
+    F_out, U_out, V_out = (ti.Matrix.field(3, 3, ti.f32, sim.x.shape) for _ in range(3))
+    sig_out = ti.Vector.field(3, ti.f32, sim.x.shape)
+
+    @ti.kernel
+    def svd_of_the_next_F():
+        for s, p in sim.x:
+            F = (ti.Matrix.identity(ti.f32, 3) + sim.dt * sim.C[s, p]) @ sim.F[s, p]
+            U, sig, V = warm_started_svd(F, sim.V[s, p])
+            F_out[s, p], U_out[s, p], V_out[s, p], sig_out[s, p] = F, U, V, sig
+
+    svd_of_the_next_F()
+    F, U, V, sig = (f.to_numpy()[0].astype(np.float64) for f in (F_out, U_out, V_out, sig_out))
+    assert np.abs(F - np.eye(3)).max() > 0.3  # the grip really deformed the material
+    norm = np.linalg.norm(F, axis=(1, 2))
+    reconstruction = np.linalg.norm(np.einsum("nij,nj,nkj->nik", U, sig, V) - F, axis=(1, 2)) / norm
+    exact = np.linalg.svd(F, compute_uv=False)
+    singular_values = np.abs(np.sort(sig, axis=1)[:, ::-1] - exact).max(axis=1) / exact[:, 0]
+    orthonormal = np.abs(np.einsum("nji,njk->nik", V, V) - np.eye(3)).max(axis=(1, 2))
+    assert reconstruction.max() < 2e-6 and singular_values.max() < 2e-6 and orthonormal.max() < 2e-6, (
+        reconstruction.max(), singular_values.max(), orthonormal.max())
+
+
 def test_action_outside_the_workspace_is_refused(sim):
     with pytest.raises(ActionOutOfRange, match=r"grip x=0\.3 is outside the workspace.*y in"):
         sim.grip([0.3, 0.0, 0.02, 0.0], where="episode 0 grip 0")
