@@ -416,12 +416,14 @@ class PlasticineSim:
         if excess > 0:
             eps -= excess / dev.norm() * dev
             sig = ti.exp(eps)
-            F = U @ ti.Matrix([[sig[0], 0, 0], [0, sig[1], 0], [0, 0, sig[2]]]) @ V.transpose()
+            F = ti.Matrix.cols([U[:, d] * sig[d] for d in ti.static(range(3))]) @ V.transpose()
         self.F[s, p] = F
         J = sig[0] * sig[1] * sig[2]
-        # Fixed corotated Kirchhoff stress 2 mu (F - R) F^T + lam J (J - 1) I, with R = U V^T.
-        kirchhoff = 2 * mu * (F - U @ V.transpose()) @ F.transpose() + ti.Matrix.identity(ti.f32, 3) * lam * J * (J - 1)
-        self.affine[s, p] = stress_scale * kirchhoff + self.C[s, p]
+        # Fixed corotated Kirchhoff stress 2 mu (F - R) F^T + lam J (J - 1) I, with R = U V^T and
+        # F = U sig V^T, is U diag(2 mu sig (sig - 1) + lam J (J - 1)) U^T: a third of the products.
+        d = 2 * mu * sig * (sig - 1) + lam * J * (J - 1)
+        Ud = ti.Matrix.cols([U[:, i] * d[i] for i in ti.static(range(3))])
+        self.affine[s, p] = stress_scale * (Ud @ U.transpose()) + self.C[s, p]
 
     @ti.kernel
     def p2g(self, colour: ti.i32, n_tiles: ti.i32):

@@ -150,6 +150,27 @@ def test_warm_started_svd_matches_float64_on_deformed_material(sim):
         reconstruction.max(), singular_values.max(), orthonormal.max())
 
 
+def test_stress_is_the_fixed_corotated_kirchhoff_stress_in_float64(sim):
+    """The stress comes from the SVD's U and singular values (U diag(...) U^T): on material a grip
+    has deformed and made yield, it must equal 2 mu (F - R) F^T + lam J (J - 1) I of the stored F,
+    with R its polar rotation, as float64 computes it."""
+    sim.reset()
+    sim.grip(GripAction(0.0, 0.0, 0.02, 0.3))
+    sim.stress()  # updates F and writes affine = scale * stress + C for the next scatter
+    F, C, affine = (f.to_numpy()[0].astype(np.float64) for f in (sim.F, sim.C, sim.affine))
+    sim.reset()
+    assert np.abs(F - np.eye(3)).max() > 0.3  # the grip really deformed the material
+    W, sig, Vt = np.linalg.svd(F)
+    dev = np.log(sig) - np.log(sig).mean(axis=1, keepdims=True)
+    on_yield_surface = np.abs(np.linalg.norm(dev, axis=1) * 2 * sim.mu / sim.yield_stress - 1) < 1e-3
+    assert on_yield_surface.sum() > 10  # some of it is yielding this very substep (~1 %)
+    R, J = W @ Vt, sig.prod(axis=1)
+    exact = 2 * sim.mu * (F - R) @ F.transpose(0, 2, 1) + (sim.lam * J * (J - 1))[:, None, None] * np.eye(3)
+    scale = -sim.dt * 4 / sim.dx**2 * sim.inv_density
+    error = np.abs((affine - C) / scale - exact).max(axis=(1, 2)) / np.abs(exact).max()
+    assert error.max() < 1e-4, error.max()
+
+
 def test_action_outside_the_workspace_is_refused(sim):
     with pytest.raises(ActionOutOfRange, match=r"grip x=0\.3 is outside the workspace.*y in"):
         sim.grip([0.3, 0.0, 0.02, 0.0], where="episode 0 grip 0")
