@@ -1,0 +1,86 @@
+"""A simulator change against an earlier revision, interleaved in one process.
+
+On these shared VMs one run of benchmarks/sim.py moves by +-20 % from the next, more than most
+kernel changes gain. This loads deform_dataset/sim.py of a git revision next to the working
+tree's, grips both the same way (default configuration, 1 thread unless --threads), then times
+them in alternation: the stress kernel (10 calls) and one env step per round. Each round gives a
+paired ratio new / old, so drifts of the machine cancel; it prints min and median of each and the
+median and range of the paired ratios. The old revision runs with today's config.py and
+render.py, so it must not need fields they have lost.
+
+    .venv/bin/python benchmarks/sim_ab.py --old 1b29a7b [--rounds 15] [--threads 1]
+"""
+
+import argparse
+import importlib.util
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def load_sim_module(name: str, path: Path, settings: tuple):
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    module._TI_SETTINGS = settings  # Taichi is initialised once per process, by the working tree's module
+    return module
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--old", required=True, help="git revision whose deform_dataset/sim.py is the baseline")
+    ap.add_argument("--rounds", type=int, default=15)
+    ap.add_argument("--threads", type=int, default=1)
+    args = ap.parse_args()
+    show = subprocess.run(["git", "show", f"{args.old}:deform_dataset/sim.py"], cwd=REPO, capture_output=True, text=True)
+    if show.returncode:
+        sys.exit(f"sim_ab: git show {args.old}:deform_dataset/sim.py failed: {show.stderr.strip()}")
+
+    import taichi as ti
+
+    from deform_dataset.config import SimConfig
+    from deform_dataset.sim import init_taichi
+
+    init_taichi("cpu", args.threads)
+    with tempfile.TemporaryDirectory() as tmp:
+        old_path = Path(tmp) / "sim_old.py"
+        old_path.write_text(show.stdout)
+        versions = {args.old: load_sim_module("sim_old", old_path, ("cpu", args.threads)),
+                    "working tree": load_sim_module("sim_new", REPO / "deform_dataset" / "sim.py", ("cpu", args.threads))}
+        sims = {k: m.PlasticineSim(SimConfig(num_threads=args.threads)) for k, m in versions.items()}
+        for k, sim in sims.items():  # deformed, partly yielding material: the SVD's realistic case
+            sim.grip(versions[k].GripAction(0.0, 0.0, 0.02, 0.3))
+            sim.env_step()
+        times = {k: {"stress kernel": [], "env step": []} for k in sims}
+        for _ in range(args.rounds):
+            for k, sim in sims.items():
+                ti.sync()
+                t = time.perf_counter()
+                for _ in range(10):
+                    sim.stress()
+                ti.sync()
+                times[k]["stress kernel"].append((time.perf_counter() - t) / 10 * 1e3)
+                t = time.perf_counter()
+                sim.env_step()
+                ti.sync()
+                times[k]["env step"].append((time.perf_counter() - t) * 1e3)
+    cfg = SimConfig(num_threads=args.threads)
+    print(f"{cfg.n_particles:,} particles, {cfg.grid_size}^3 grid, {args.threads} thread(s), {args.rounds} rounds")
+    print(f"{'version':<16}{'what':<16}{'min ms':>10}{'median ms':>12}")
+    for k, t in times.items():
+        for what, v in t.items():
+            print(f"{k:<16}{what:<16}{min(v):>10.2f}{statistics.median(v):>12.2f}")
+    new, old = times["working tree"], times[args.old]
+    for what in new:
+        r = [a / b for a, b in zip(new[what], old[what])]
+        print(f"paired working tree / {args.old}, {what}: median {statistics.median(r):.3f}x "
+              f"(range {min(r):.3f}-{max(r):.3f})")
+
+
+if __name__ == "__main__":
+    main()
