@@ -131,8 +131,8 @@ def warm_started_svd(A, V_prev):
     F changes little per substep, so V_prev nearly diagonalises F^T F and two Jacobi sweeps
     converge to float32 precision (reconstruction error ~6e-7, like ti.svd's 5 cold sweeps)
     at half of ti.svd's cost, which was 60% of particle-to-grid. A rotation whose off-diagonal
-    is already below float32 resolution is skipped: after the first sweep that is most of them
-    (one thread: ~20 % off a substep, the same accuracy; tests/test_sim.py checks it).
+    is already below float32 resolution is skipped: after the first sweep that is most of them,
+    at the same accuracy (tests/test_sim.py checks it against float64; timings: benchmarks/sim_ab.py).
     """
     B0 = A @ V_prev  # V^T (F^T F) V as (F V)^T (F V): one product fewer
     S = B0.transpose() @ B0
