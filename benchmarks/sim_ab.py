@@ -47,12 +47,13 @@ def main() -> None:
     from deform_dataset.sim import init_taichi
 
     init_taichi("cpu", args.threads)
+    cfg = SimConfig(num_threads=args.threads)
     with tempfile.TemporaryDirectory() as tmp:
         old_path = Path(tmp) / "sim_old.py"
         old_path.write_text(show.stdout)
         versions = {args.old: load_sim_module("sim_old", old_path, ("cpu", args.threads)),
                     "working tree": load_sim_module("sim_new", REPO / "deform_dataset" / "sim.py", ("cpu", args.threads))}
-        sims = {k: m.PlasticineSim(SimConfig(num_threads=args.threads)) for k, m in versions.items()}
+        sims = {k: m.PlasticineSim(cfg) for k, m in versions.items()}
         for k, sim in sims.items():  # deformed, partly yielding material: the SVD's realistic case
             sim.grip(versions[k].GripAction(0.0, 0.0, 0.02, 0.3))
             sim.env_step()
@@ -69,7 +70,6 @@ def main() -> None:
                 sim.env_step()
                 ti.sync()
                 times[k]["env step"].append((time.perf_counter() - t) * 1e3)
-    cfg = SimConfig(num_threads=args.threads)
     print(f"{cfg.n_particles:,} particles, {cfg.grid_size}^3 grid, {args.threads} thread(s), {args.rounds} rounds")
     print(f"{'version':<16}{'what':<16}{'min ms':>10}{'median ms':>12}")
     for k, t in times.items():

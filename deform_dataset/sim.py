@@ -125,6 +125,12 @@ def orthonormal_columns(B):
 
 
 @ti.func
+def scaled_columns(M, v):
+    """M diag(v), without the diagonal matrix's zero products."""
+    return ti.Matrix.cols([M[:, d] * v[d] for d in ti.static(range(3))])
+
+
+@ti.func
 def warm_started_svd(A, V_prev):
     """SVD of a 3x3 F with det > 0, warm-started from the last substep's right singular vectors.
 
@@ -416,14 +422,13 @@ class PlasticineSim:
         if excess > 0:
             eps -= excess / dev.norm() * dev
             sig = ti.exp(eps)
-            F = ti.Matrix.cols([U[:, d] * sig[d] for d in ti.static(range(3))]) @ V.transpose()
+            F = scaled_columns(U, sig) @ V.transpose()
         self.F[s, p] = F
         J = sig[0] * sig[1] * sig[2]
         # Fixed corotated Kirchhoff stress 2 mu (F - R) F^T + lam J (J - 1) I, with R = U V^T and
         # F = U sig V^T, is U diag(2 mu sig (sig - 1) + lam J (J - 1)) U^T: a third of the products.
         d = 2 * mu * sig * (sig - 1) + lam * J * (J - 1)
-        Ud = ti.Matrix.cols([U[:, i] * d[i] for i in ti.static(range(3))])
-        self.affine[s, p] = stress_scale * (Ud @ U.transpose()) + self.C[s, p]
+        self.affine[s, p] = stress_scale * (scaled_columns(U, d) @ U.transpose()) + self.C[s, p]
 
     @ti.kernel
     def p2g(self, colour: ti.i32, n_tiles: ti.i32):
@@ -450,7 +455,7 @@ class PlasticineSim:
                 # momentum / p_mass at node base + o: vp + affine (o - fx) dx = m0 + A o, summed up along i, j, k
                 A = self.affine[s, p] * self.dx
                 m0 = self.v[s, p] - A @ fx
-                a = [ti.Vector([A[0, d], A[1, d], A[2, d]]) for d in ti.static(range(3))]
+                a = [A[:, d] for d in ti.static(range(3))]
                 for i in ti.static(range(3)):
                     mi = m0 + i * a[0] if ti.static(i) else m0
                     for j in ti.static(range(3)):

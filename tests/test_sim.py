@@ -118,6 +118,11 @@ def test_bit_identical_across_processes_and_thread_counts():
     assert one == two
 
 
+def grip_to_deform(sim) -> None:
+    sim.reset()
+    sim.grip(GripAction(0.0, 0.0, 0.02, 0.3))
+
+
 def test_warm_started_svd_matches_float64_on_deformed_material(sim):
     """The SVD skips the Jacobi rotations whose off-diagonal is below float32 resolution (most of
     the second sweep): it must still reconstruct F, keep V orthonormal and give float64's singular
@@ -126,8 +131,7 @@ def test_warm_started_svd_matches_float64_on_deformed_material(sim):
 
     from deform_dataset.sim import warm_started_svd
 
-    sim.reset()
-    sim.grip(GripAction(0.0, 0.0, 0.02, 0.3))
+    grip_to_deform(sim)
     F_out, U_out, V_out = (ti.Matrix.field(3, 3, ti.f32, sim.x.shape) for _ in range(3))
     sig_out = ti.Vector.field(3, ti.f32, sim.x.shape)
 
@@ -154,8 +158,7 @@ def test_stress_is_the_fixed_corotated_kirchhoff_stress_in_float64(sim):
     """The stress comes from the SVD's U and singular values (U diag(...) U^T): on material a grip
     has deformed and made yield, it must equal 2 mu (F - R) F^T + lam J (J - 1) I of the stored F,
     with R its polar rotation, as float64 computes it."""
-    sim.reset()
-    sim.grip(GripAction(0.0, 0.0, 0.02, 0.3))
+    grip_to_deform(sim)
     sim.stress()  # updates F and writes affine = scale * stress + C for the next scatter
     F, C, affine = (f.to_numpy()[0].astype(np.float64) for f in (sim.F, sim.C, sim.affine))
     sim.reset()
