@@ -93,13 +93,12 @@ def profile_kernels(threads: int, steps: int) -> dict:
         return run
 
     # env_step itself, each launch timed alone; active_box (bounds kernel + NaN / escape check) and
-    # sort_into_tiles (numpy counting sort + uploads) are its host-side work
-    for name in ("active_box", "sort_into_tiles", "stress", "p2g", "grid_update", "g2p"):
+    # sort_particles (numpy sort + upload) are its host-side work
+    for name in ("active_box", "sort_particles", "stress", "p2g", "grid_update", "g2p"):
         setattr(sim, name, timed(name, getattr(sim, name)))
     for _ in range(steps):
         sim.env_step()
-    tiles_per_colour = [int(n) for n in (sim.tile_count.to_numpy() > 0).sum(1)]
-    return {"threads": threads, "tiles_per_colour": tiles_per_colour,
+    return {"threads": threads, "p2g_blocks": sim.cfg.p2g_blocks,
             "ms_per_env_step": {k: v / steps * 1e3 for k, v in wall.items()},
             "cpu_per_wall": {k: cpu[k] / v for k, v in wall.items()}, "launch_length": launch_length()}
 
@@ -193,7 +192,7 @@ def main() -> None:
                 for k, ms in r["ms_per_env_step"].items():
                     print(f"{k:<16}{threads:>8}{ms:>18.1f}{r['cpu_per_wall'][k]:>18.2f}")
                 print(f"{'total':<16}{threads:>8}{sum(r['ms_per_env_step'].values()):>18.1f}"
-                      f"    tiles per colour {r['tiles_per_colour']}")
+                      f"    p2g blocks {r['p2g_blocks']}")
                 print(f"  a pure-compute kernel, CPU time / wall by launch length: "
                       + ", ".join(f"{k} {v:.2f}" for k, v in r["launch_length"].items()))
         return
@@ -206,7 +205,7 @@ def main() -> None:
     print(f"\n{'implementation':<44}{'threads':>8}{'us/particle/substep (best)':>30}")
     for (which, threads), rs in rows.items():
         best = min(r["us_per_particle_substep"] for r in rs)
-        name = "baseline (atomics, ti.svd, full grid)" if which == "baseline" else "deform_wm (coloured tiles, warm SVD)"
+        name = "baseline (atomics, ti.svd, full grid)" if which == "baseline" else "deform_wm (p2g blocks, warm SVD)"
         print(f"{name:<44}{threads:>8}{best:>30.3f}")
     best = {k: min(r["us_per_particle_substep"] for r in rs) for k, rs in rows.items()}
     print(f"deform_wm / baseline, 1 thread: {best[('deform_wm', 1)] / best[('baseline', 1)]:.2f}x; "

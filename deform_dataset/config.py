@@ -65,6 +65,10 @@ class SimConfig:
     particle_seed: int = 0  # the initial cube's particle sampling: the same in every episode
     arch: str = "cpu"  # "cpu" or "cuda"; never ti.gpu (it picks slow software Vulkan here)
     num_threads: int | None = None  # CPU threads for Taichi; None = Taichi's default
+    # Particle-to-grid scatters each scene's particles in this many fixed blocks, one thread each,
+    # into private grids summed in block order: results depend on it in their last bits, never on
+    # num_threads. More blocks than threads lets a late-waking thread still take a share.
+    p2g_blocks: int = 4
 
     @property
     def dx(self) -> float:
@@ -96,6 +100,8 @@ class SimConfig:
             raise ValueError(f"sim.boundary_cells={self.boundary_cells}: expected 1..{self.grid_size // 4 - 1}")
         if self.grid_size < 16:
             raise ValueError(f"sim.grid_size={self.grid_size}: expected >= 16 cells per side")
+        if not (isinstance(self.p2g_blocks, int) and 1 <= self.p2g_blocks <= 64):
+            raise ValueError(f"sim.p2g_blocks={self.p2g_blocks!r}: expected an integer in 1..64")
         if self.substeps <= 0:
             raise ValueError(f"sim.substeps={self.substeps}: expected >= 1")
         if self.dt is not None and not self.dt > 0:

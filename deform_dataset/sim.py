@@ -1,16 +1,17 @@
 """3D MLS-MPM plasticine squeezed by two vertical cylindrical fingers (Taichi).
 
 Material as in PlasticineLab: fixed-corotated elasticity, von Mises return mapping on the
-Hencky strain. Particle-to-grid runs over 4-coloured tiles with plain adds in a fixed
-order (see `p2g`): bit-identical for any CPU thread count, and faster than atomics.
+Hencky strain. Particle-to-grid scatters fixed blocks of particles into private grids with
+plain adds, summed in a fixed order (see `p2g`): bit-identical for any CPU thread count, and
+faster than atomics.
 
 Internally the domain is [0, 1]^3 with z up; the world frame (what callers see) has its
 origin on the floor under the cube's centre: world = sim - (0.5, 0.5, floor_height).
 
 `scenes=B` simulates B independent copies (episodes, or a planner's candidate grips) in one set
 of kernels: every field has a leading scene axis, so one launch carries B scenes' work and there
-are B times more tiles to share among threads. On this CPU that pays for small scenes (launch
-cost dominates at 3k particles) and for two threads; one scene cannot fill a GPU at all. Each
+are B times more particle blocks to share among threads. On this CPU that pays for small scenes
+(launch cost dominates at 3k particles) and for two threads; one scene cannot fill a GPU at all. Each
 scene's result is bit-identical to simulating it alone (the per-node sums keep their order;
 see `p2g`).
 """
@@ -25,7 +26,7 @@ import taichi as ti
 from deform_dataset.config import GripConfig, RenderConfig, SimConfig
 
 STICKY = 10.0  # floor friction >= this means no slip at all (PlasticineLab's convention)
-TILE = 4  # cells per tile side: same-colour tiles must be > 3 cells apart (stencil 3 + 1 cell of drift)
+TILE = 4  # cells per side of the columns the particles are sorted by (cache locality in p2g)
 
 
 class SimulationError(RuntimeError):
@@ -182,14 +183,13 @@ class PlasticineSim:
         self.F = ti.Matrix.field(3, 3, ti.f32, P)
         self.V = ti.Matrix.field(3, 3, ti.f32, P)  # right singular vectors of F (warm start)
         self.affine = ti.Matrix.field(3, 3, ti.f32, P)  # stress + C, from stress() to p2g()
-        # (momentum, mass) / p_mass per node in one 16-byte vector: one load + store per scatter
-        self.grid_mm = ti.Vector.field(4, ti.f32, (B, n, n, n))
-        # Particles sorted into 4x4-cell columns (tiles) in 4 colours, refreshed every env step;
-        # `order` holds scene * N + particle.
+        # (momentum, mass) / p_mass per node in one 16-byte vector: one load + store per scatter;
+        # one grid per particle block (see p2g), block outermost so threads never share a cache line
+        self.grid_mm = ti.Vector.field(4, ti.f32, (c.p2g_blocks, B, n, n, n))
+        # Each scene's particles sorted by 4x4-cell column, refreshed every env step; `order`
+        # holds scene * N + particle.
         self.tiles_per_side = -(-n // TILE)
         self.order = ti.field(ti.i32, B * c.n_particles)
-        self.tile_start = ti.field(ti.i32, (4, B * self.tiles_per_side**2))
-        self.tile_count = ti.field(ti.i32, (4, B * self.tiles_per_side**2))
         self.grid_v = ti.Vector.field(3, ti.f32, (B, n, n, n))
         # Fingers: axis foot (x, y, z of the fingertip) and velocity, in sim coordinates.
         self.finger_pos = ti.Vector.field(3, ti.f32, (B, 2))
@@ -332,41 +332,27 @@ class PlasticineSim:
 
     def env_step(self, where: str = "") -> None:
         lo, hi = self.active_box(where)
-        tiles_per_colour = self.sort_into_tiles()
+        self.sort_particles()
         box = (*lo.tolist(), *hi.tolist())
         # Every kernel task costs 50-100 us here (Taichi's thread pool hands each one to a worker),
-        # more than the grid kernels' own work at 10k particles. So a substep is 6 launches, not 9:
-        # g2p also computes the next substep's stress and moves the fingers, and grid_update
-        # leaves the grid zeroed for the next p2g.
+        # and a launch under ~1-2 ms ends before a second worker has woken to join it (measured:
+        # benchmarks/sim.py --profile). So a substep is 3 launches: g2p also computes the next substep's stress and moves the fingers, and
+        # grid_update sums the blocks' grids and leaves them zeroed for the next p2g.
         self.stress()
         for s in range(self.cfg.substeps):
-            for colour, n_tiles in enumerate(tiles_per_colour):
-                if n_tiles:
-                    self.p2g(colour, n_tiles)
+            self.p2g()
             self.grid_update(*box)
             self.g2p(s < self.cfg.substeps - 1)
 
-    def sort_into_tiles(self) -> list[int]:
-        """Counting sort of the particles by (colour, scene, tile); stable, so the order is
-        deterministic and each scene's particles keep the order they have when simulated alone."""
+    def sort_particles(self) -> None:
+        """Stable sort of each scene's particles by 4x4-cell column: a p2g block then scatters
+        into a compact part of its grid. Stable, so the order is deterministic and a scene's
+        particles keep the order they have when simulated alone."""
         base = np.floor(self.x.to_numpy()[..., :2].reshape(-1, 2) * self.n - 0.5).astype(np.int64)
         tx, ty = base[:, 0] // TILE, base[:, 1] // TILE
-        colour = (tx % 2) * 2 + ty % 2
         scene = np.repeat(np.arange(self.scenes), self.n_particles)
-        tiles = self.scenes * self.tiles_per_side**2  # per colour, over all scenes
-        key = colour * tiles + (scene * self.tiles_per_side + tx) * self.tiles_per_side + ty
+        key = (scene * self.tiles_per_side + tx) * self.tiles_per_side + ty
         self.order.from_numpy(np.argsort(key, kind="stable").astype(np.int32))
-        counts = np.bincount(key, minlength=4 * tiles).reshape(4, tiles)
-        starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).reshape(4, tiles)
-        start, count = np.zeros((4, tiles), np.int32), np.zeros((4, tiles), np.int32)
-        used = []
-        for c in range(4):  # keep only non-empty tiles, packed at the front of each colour's row
-            nz = np.flatnonzero(counts[c])
-            start[c, : len(nz)], count[c, : len(nz)] = starts[c, nz], counts[c, nz]
-            used.append(len(nz))
-        self.tile_start.from_numpy(start)
-        self.tile_count.from_numpy(count)
-        return used
 
     def active_box(self, where: str) -> tuple[np.ndarray, np.ndarray]:
         """Grid cells that particles of any scene can reach this env step; also the NaN / escape check."""
@@ -431,23 +417,22 @@ class PlasticineSim:
         self.affine[s, p] = stress_scale * (scaled_columns(U, d) @ U.transpose()) + self.C[s, p]
 
     @ti.kernel
-    def p2g(self, colour: ti.i32, n_tiles: ti.i32):
-        """Scatter the particles of one tile colour: one thread per tile, plain (non-atomic) adds.
+    def p2g(self):
+        """Scatter each scene's particles in p2g_blocks fixed blocks (slices of the sorted order),
+        one thread per block, each into its own grid with plain (non-atomic) adds.
 
-        Same-colour tiles are 4 cells apart, so their 3x3x3 stencils never share a node even
-        if a particle drifts a cell from the tile it was sorted into. Each node thus sums its
-        contributions in a fixed order (colour, then particle index): bit-identical for any
-        thread count, and no atomic read-modify-writes (those were half of p2g's time). A tile
-        belongs to one scene and writes only that scene's grid, so scenes never touch each
-        other's nodes and each node's order is the one of its scene simulated alone.
+        grid_update sums the blocks' grids in block order, so each node sums its contributions
+        in a fixed order (block, then sorted position) that depends on the block count, never on
+        the thread count: bit-identical for any number of threads, with no atomic read-modify-
+        writes (those were half of p2g's time), and one launch per substep where 4-coloured tiles
+        took four. Blocks split each scene's N particles on their own, so a scene's sums are
+        those of the scene simulated alone. The grids cost p2g_blocks x 16 bytes per node.
         """
-        inv_dx = 1.0 / self.dx
-        ti.loop_config(block_dim=1)  # a handful of heavy tiles: hand them out one at a time
-        for t in range(n_tiles):
-            start, count = self.tile_start[colour, t], self.tile_count[colour, t]
-            for q in range(count):
-                sp = self.order[start + q]
-                s, p = sp // self.n_particles, sp % self.n_particles
+        inv_dx, N, K = 1.0 / self.dx, self.n_particles, ti.static(self.cfg.p2g_blocks)
+        ti.loop_config(block_dim=1)  # a few heavy blocks: hand them out one at a time
+        for s, b in ti.ndrange(self.scenes, K):
+            for q in range(s * N + b * N // K, s * N + (b + 1) * N // K):
+                p = self.order[q] - s * N
                 Xp = self.x[s, p] * inv_dx
                 base = ti.cast(Xp - 0.5, ti.i32)
                 fx = Xp - base
@@ -464,7 +449,7 @@ class PlasticineSim:
                             m = mij + k * a[2] if ti.static(k) else mij
                             weight = w[i][0] * w[j][1] * w[k][2]
                             node = base + ti.Vector([i, j, k])
-                            self.grid_mm[s, node] = self.grid_mm[s, node] + weight * ti.Vector([m[0], m[1], m[2], 1.0])
+                            self.grid_mm[b, s, node] = self.grid_mm[b, s, node] + weight * ti.Vector([m[0], m[1], m[2], 1.0])
 
     @ti.func
     def finger_sdf(self, q, s, f):
@@ -505,8 +490,10 @@ class PlasticineSim:
         for s, i, j, k in ti.ndrange(self.scenes, (x0, x1), (y0, y1), (z0, z1)):
             I = ti.Vector([i, j, k])
             v = ti.Vector.zero(ti.f32, 3)
-            mm = self.grid_mm[s, I]
-            self.grid_mm[s, I] = ti.Vector.zero(ti.f32, 4)  # zeroed for the next substep's p2g
+            mm = ti.Vector.zero(ti.f32, 4)
+            for b in ti.static(range(self.cfg.p2g_blocks)):  # in block order: see p2g
+                mm += self.grid_mm[b, s, I]
+                self.grid_mm[b, s, I] = ti.Vector.zero(ti.f32, 4)  # zeroed for the next substep's p2g
             if mm[3] > 0:
                 v = ti.Vector([mm[0], mm[1], mm[2]]) / mm[3]
                 v[2] -= self.dt * self.gravity

@@ -33,13 +33,16 @@ def strip_extent(points, action: GripAction) -> float:
 def test_grid_mass_equals_particle_mass(sim):
     sim.reset()
     sim.env_step("warm-up")
-    # p2g adds to the grid without clearing it first: every substep's grid_update must leave it zeroed.
+    # p2g adds to the grids without clearing them first: every substep's grid_update must leave them zeroed.
     assert not sim.grid_mm.to_numpy().any()
-    for colour, n in enumerate(sim.sort_into_tiles()):
-        if n:
-            sim.p2g(colour, n)
-    # Each particle's B-spline weights sum to 1, so the grid holds exactly N particle masses.
-    assert sim.grid_mm.to_numpy()[..., 3].sum() == pytest.approx(sim.cfg.n_particles, rel=1e-4)
+    sim.sort_particles()
+    sim.p2g()
+    # Each particle's B-spline weights sum to 1, so the blocks' grids hold exactly N particle masses,
+    # each block its own share: a particle scattered twice or not at all would show here.
+    mass = sim.grid_mm.to_numpy()[..., 3].reshape(sim.cfg.p2g_blocks, -1).sum(axis=1)
+    N, K = sim.cfg.n_particles, sim.cfg.p2g_blocks
+    assert K > 1
+    assert mass == pytest.approx([(b + 1) * N // K - b * N // K for b in range(K)], rel=1e-4)
 
 
 def test_cube_at_rest_keeps_its_shape(sim):
@@ -116,6 +119,18 @@ def test_bit_identical_across_processes_and_thread_counts():
     one, two, one_again = run(1), run(2), run(1)
     assert one == one_again
     assert one == two
+
+
+def test_p2g_blocks_change_only_the_rounding():
+    """The block count fixes each node's summation order, so it may move results in float32's last
+    bits and no further: a block whose grid went unsummed or was summed twice would move them by cm."""
+    cfg = dict(n_particles=2000, grid_size=32)
+    one, three = (PlasticineSim(SimConfig(**cfg, p2g_blocks=k), render=tiny_render()) for k in (1, 3))
+    for sim in (one, three):
+        sim.grip(GripAction(0.01, -0.01, 0.02, 0.5))
+    moved = np.abs(one.particles() - one.initial_positions()).max()
+    assert moved > 0.01  # the grip really moved material
+    assert np.abs(one.particles() - three.particles()).max() < 1e-5
 
 
 def grip_to_deform(sim) -> None:
@@ -244,6 +259,8 @@ def test_bad_configurations_are_refused_with_the_limit():
         SimConfig(n_particles=0).validate()
     with pytest.raises(ValueError, match="poisson_ratio=0.5"):
         SimConfig(material=MaterialConfig(poisson_ratio=0.5)).validate()
+    with pytest.raises(ValueError, match=r"sim.p2g_blocks=0: expected an integer in 1..64"):
+        SimConfig(p2g_blocks=0).validate()
     assert SimConfig().resolved_dt < SimConfig().dt_limit
     # Stiffer material, smaller limit: dt follows the stability rule, not a constant.
     assert SimConfig(material=MaterialConfig(youngs_modulus=2e4)).dt_limit == pytest.approx(SimConfig().dt_limit / 2)
