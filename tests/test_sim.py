@@ -121,16 +121,16 @@ def test_bit_identical_across_processes_and_thread_counts():
     assert one == two
 
 
-def test_p2g_blocks_change_only_the_rounding():
+def test_p2g_blocks_change_only_the_rounding(sim):
     """The block count fixes each node's summation order, so it may move results in float32's last
     bits and no further: a block whose grid went unsummed or was summed twice would move them by cm."""
-    cfg = dict(n_particles=2000, grid_size=32)
-    one, three = (PlasticineSim(SimConfig(**cfg, p2g_blocks=k), render=tiny_render()) for k in (1, 3))
-    for sim in (one, three):
-        sim.grip(GripAction(0.01, -0.01, 0.02, 0.5))
-    moved = np.abs(one.particles() - one.initial_positions()).max()
-    assert moved > 0.01  # the grip really moved material
-    assert np.abs(one.particles() - three.particles()).max() < 1e-5
+    one = PlasticineSim(small_sim(p2g_blocks=1), render=tiny_render())
+    assert sim.cfg.p2g_blocks > 1
+    for s in (sim, one):
+        s.reset()
+        s.grip(GripAction(0.01, -0.01, 0.02, 0.5))
+    assert np.abs(one.particles() - one.initial_positions()).max() > 0.01  # the grip really moved material
+    assert np.abs(one.particles() - sim.particles()).max() < 1e-5
 
 
 def grip_to_deform(sim) -> None:
