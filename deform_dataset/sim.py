@@ -27,6 +27,10 @@ from deform_dataset.config import GripConfig, RenderConfig, SimConfig
 
 STICKY = 10.0  # floor friction >= this means no slip at all (PlasticineLab's convention)
 TILE = 4  # cells per side of the columns the particles are sorted by (cache locality in p2g)
+# Taichi 1.7's CPU backend hands a range-for to its threads in chunks of at least 512 iterations
+# (ti.loop_config(block_dim=...) does not lower it), so a loop over a few heavy blocks would run on
+# one thread: each block gets this many iterations, of which only the first works.
+CPU_CHUNK = 512
 
 
 class SimulationError(RuntimeError):
@@ -428,28 +432,33 @@ class PlasticineSim:
         took four. Blocks split each scene's N particles on their own, so a scene's sums are
         those of the scene simulated alone. The grids cost p2g_blocks x 16 bytes per node.
         """
-        inv_dx, N, K = 1.0 / self.dx, self.n_particles, ti.static(self.cfg.p2g_blocks)
-        ti.loop_config(block_dim=1)  # a few heavy blocks: hand them out one at a time
-        for s, b in ti.ndrange(self.scenes, K):
-            for q in range(s * N + b * N // K, s * N + (b + 1) * N // K):
-                p = self.order[q] - s * N
-                Xp = self.x[s, p] * inv_dx
-                base = ti.cast(Xp - 0.5, ti.i32)
-                fx = Xp - base
-                w = [0.5 * (1.5 - fx) ** 2, 0.75 - (fx - 1) ** 2, 0.5 * (fx - 0.5) ** 2]
-                # momentum / p_mass at node base + o: vp + affine (o - fx) dx = m0 + A o, summed up along i, j, k
-                A = self.affine[s, p] * self.dx
-                m0 = self.v[s, p] - A @ fx
-                a = [A[:, d] for d in ti.static(range(3))]
-                for i in ti.static(range(3)):
-                    mi = m0 + i * a[0] if ti.static(i) else m0
-                    for j in ti.static(range(3)):
-                        mij = mi + j * a[1] if ti.static(j) else mi
-                        for k in ti.static(range(3)):
-                            m = mij + k * a[2] if ti.static(k) else mij
-                            weight = w[i][0] * w[j][1] * w[k][2]
-                            node = base + ti.Vector([i, j, k])
-                            self.grid_mm[b, s, node] = self.grid_mm[b, s, node] + weight * ti.Vector([m[0], m[1], m[2], 1.0])
+        N, K = self.n_particles, ti.static(self.cfg.p2g_blocks)
+        for s, b, first in ti.ndrange(self.scenes, K, CPU_CHUNK):
+            if first == 0:
+                for q in range(s * N + b * N // K, s * N + (b + 1) * N // K):
+                    self.scatter(s, self.order[q] - s * N, b)
+
+    @ti.func
+    def scatter(self, s, p, b):
+        """One particle's momentum and mass into block b's grid, with plain (non-atomic) adds."""
+        inv_dx = 1.0 / self.dx
+        Xp = self.x[s, p] * inv_dx
+        base = ti.cast(Xp - 0.5, ti.i32)
+        fx = Xp - base
+        w = [0.5 * (1.5 - fx) ** 2, 0.75 - (fx - 1) ** 2, 0.5 * (fx - 0.5) ** 2]
+        # momentum / p_mass at node base + o: vp + affine (o - fx) dx = m0 + A o, summed up along i, j, k
+        A = self.affine[s, p] * self.dx
+        m0 = self.v[s, p] - A @ fx
+        a = [A[:, d] for d in ti.static(range(3))]
+        for i in ti.static(range(3)):
+            mi = m0 + i * a[0] if ti.static(i) else m0
+            for j in ti.static(range(3)):
+                mij = mi + j * a[1] if ti.static(j) else mi
+                for k in ti.static(range(3)):
+                    m = mij + k * a[2] if ti.static(k) else mij
+                    weight = w[i][0] * w[j][1] * w[k][2]
+                    node = base + ti.Vector([i, j, k])
+                    self.grid_mm[b, s, node] = self.grid_mm[b, s, node] + weight * ti.Vector([m[0], m[1], m[2], 1.0])
 
     @ti.func
     def finger_sdf(self, q, s, f):
