@@ -100,7 +100,8 @@ def profile_kernels(threads: int, steps: int) -> dict:
         sim.env_step()
     return {"threads": threads, "p2g_blocks": sim.cfg.p2g_blocks,
             "ms_per_env_step": {k: v / steps * 1e3 for k, v in wall.items()},
-            "cpu_per_wall": {k: cpu[k] / v for k, v in wall.items()}, "launch_length": launch_length()}
+            "cpu_per_wall": {k: cpu[k] / v for k, v in wall.items()}, "launch_length": launch_length(),
+            "few_iterations": few_heavy_iterations()}
 
 
 def launch_length() -> dict:
@@ -129,6 +130,45 @@ def launch_length() -> dict:
         ti.sync()
         wall = (time.perf_counter() - w) / reps
         res[f"{wall * 1e3:.2f} ms"] = (time.process_time() - c) / reps / wall
+    return res
+
+
+def few_heavy_iterations() -> dict:
+    """CPU time / wall of 8 heavy loop iterations (~1 ms each), as a plain range-for and spread over
+    8 x CPU_CHUNK iterations with the work on the first of each: Taichi's CPU backend hands out at
+    least 512 iterations at a time, so the plain loop runs on one thread (why p2g spreads its blocks)."""
+    import taichi as ti
+
+    from deform_dataset.sim import CPU_CHUNK
+
+    out = ti.field(ti.f32, 8)
+
+    @ti.kernel
+    def plain(n: ti.i32):
+        for t in range(8):
+            x = t * 1e-4
+            for _ in range(n):
+                x = ti.sin(x) * 1.0001 + 0.001
+            out[t] = x
+
+    @ti.kernel
+    def spread(n: ti.i32):
+        for t, first in ti.ndrange(8, CPU_CHUNK):
+            if first == 0:
+                x = t * 1e-4
+                for _ in range(n):
+                    x = ti.sin(x) * 1.0001 + 0.001
+                out[t] = x
+
+    res = {}
+    for name, kernel in (("plain range(8)", plain), ("8 x CPU_CHUNK", spread)):
+        kernel(100_000)
+        ti.sync()
+        w, c = time.perf_counter(), time.process_time()
+        for _ in range(5):
+            kernel(100_000)
+        ti.sync()
+        res[name] = (time.process_time() - c) / (time.perf_counter() - w)
     return res
 
 
@@ -195,6 +235,8 @@ def main() -> None:
                       f"    p2g blocks {r['p2g_blocks']}")
                 print(f"  a pure-compute kernel, CPU time / wall by launch length: "
                       + ", ".join(f"{k} {v:.2f}" for k, v in r["launch_length"].items()))
+                print(f"  8 heavy loop iterations, CPU time / wall: "
+                      + ", ".join(f"{k} {v:.2f}" for k, v in r["few_iterations"].items()))
         return
     rows = {}
     for rep in range(args.repeats):  # interleaved, so load changes hit both implementations alike
