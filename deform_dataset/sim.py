@@ -11,8 +11,8 @@ origin on the floor under the cube's centre: world = sim - (0.5, 0.5, floor_heig
 `scenes=B` simulates B independent copies (episodes, or a planner's candidate grips) in one set
 of kernels: every field has a leading scene axis, so one launch carries B scenes' work and there
 are B times more particle blocks to share among threads. On this CPU that pays for small scenes
-(launch cost dominates at 3k particles) and for two threads; one scene cannot fill a GPU at all. Each
-scene's result is bit-identical to simulating it alone (the per-node sums keep their order;
+(launch cost dominates at 3k particles) and for two threads; one scene cannot fill a GPU at all.
+Each scene's result is bit-identical to simulating it alone (the per-node sums keep their order;
 see `p2g`).
 """
 
@@ -338,10 +338,10 @@ class PlasticineSim:
         lo, hi = self.active_box(where)
         self.sort_particles()
         box = (*lo.tolist(), *hi.tolist())
-        # Every kernel task costs 50-100 us here (Taichi's thread pool hands each one to a worker),
-        # and a launch under ~1-2 ms ends before a second worker has woken to join it (measured:
-        # benchmarks/sim.py --profile). So a substep is 3 launches: g2p also computes the next substep's stress and moves the fingers, and
-        # grid_update sums the blocks' grids and leaves them zeroed for the next p2g.
+        # Every kernel task costs 50-100 us here (Taichi's thread pool wakes a worker for each, and
+        # on this VM an idle vCPU wakes through the hypervisor). So a substep is 3 launches: g2p
+        # also computes the next substep's stress and moves the fingers, and grid_update sums the
+        # blocks' grids and leaves them zeroed for the next p2g.
         self.stress()
         for s in range(self.cfg.substeps):
             self.p2g()
@@ -423,7 +423,8 @@ class PlasticineSim:
     @ti.kernel
     def p2g(self):
         """Scatter each scene's particles in p2g_blocks fixed blocks (slices of the sorted order),
-        one thread per block, each into its own grid with plain (non-atomic) adds.
+        each into its own grid with plain (non-atomic) adds; a block is a CPU_CHUNK of the loop,
+        so Taichi hands each block to a thread of its own.
 
         grid_update sums the blocks' grids in block order, so each node sums its contributions
         in a fixed order (block, then sorted position) that depends on the block count, never on
