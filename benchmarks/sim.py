@@ -104,32 +104,51 @@ def profile_kernels(threads: int, steps: int) -> dict:
             "few_iterations": few_heavy_iterations()}
 
 
+def spin_func():
+    """A ti.func of pure compute, no memory traffic: n dependent sin steps from a seed (imported
+    lazily, as everywhere here, so that the parent process never loads Taichi)."""
+    import taichi as ti
+
+    @ti.func
+    def spin_value(seed, n):
+        x = seed * 1e-4
+        for _ in range(n):
+            x = ti.sin(x) * 1.0001 + 0.001
+        return x
+
+    return spin_value
+
+
+def cpu_per_wall(kernel, n: int, reps: int) -> tuple[float, float]:
+    """Wall seconds per launch of kernel(n) after a warm-up, and the process's CPU time / wall."""
+    import taichi as ti
+
+    kernel(n)
+    ti.sync()
+    w, c = time.perf_counter(), time.process_time()
+    for _ in range(reps):
+        kernel(n)
+    ti.sync()
+    wall = time.perf_counter() - w
+    return wall / reps, (time.process_time() - c) / wall
+
+
 def launch_length() -> dict:
     """CPU time / wall of one pure-compute kernel (10k independent iterations, no memory traffic)
     by its length: how long a launch must run before Taichi's second worker thread joins it."""
     import taichi as ti
 
-    out = ti.field(ti.f32, 10_000)
+    out, spin_value = ti.field(ti.f32, 10_000), spin_func()
 
     @ti.kernel
     def spin(n: ti.i32):
         for i in out:
-            x = i * 1e-4
-            for _ in range(n):
-                x = ti.sin(x) * 1.0001 + 0.001
-            out[i] = x
+            out[i] = spin_value(i, n)
 
     res = {}
     for n in (2, 20, 200, 2000):
-        spin(n)
-        ti.sync()
-        reps = max(3, 2000 // n)
-        w, c = time.perf_counter(), time.process_time()
-        for _ in range(reps):
-            spin(n)
-        ti.sync()
-        wall = (time.perf_counter() - w) / reps
-        res[f"{wall * 1e3:.2f} ms"] = (time.process_time() - c) / reps / wall
+        wall, ratio = cpu_per_wall(spin, n, max(3, 2000 // n))
+        res[f"{wall * 1e3:.2f} ms"] = ratio
     return res
 
 
@@ -141,35 +160,21 @@ def few_heavy_iterations() -> dict:
 
     from deform_dataset.sim import CPU_CHUNK
 
-    out = ti.field(ti.f32, 8)
+    out, spin_value = ti.field(ti.f32, 8), spin_func()
 
     @ti.kernel
     def plain(n: ti.i32):
         for t in range(8):
-            x = t * 1e-4
-            for _ in range(n):
-                x = ti.sin(x) * 1.0001 + 0.001
-            out[t] = x
+            out[t] = spin_value(t, n)
 
     @ti.kernel
     def spread(n: ti.i32):
         for t, first in ti.ndrange(8, CPU_CHUNK):
             if first == 0:
-                x = t * 1e-4
-                for _ in range(n):
-                    x = ti.sin(x) * 1.0001 + 0.001
-                out[t] = x
+                out[t] = spin_value(t, n)
 
-    res = {}
-    for name, kernel in (("plain range(8)", plain), ("8 x CPU_CHUNK", spread)):
-        kernel(100_000)
-        ti.sync()
-        w, c = time.perf_counter(), time.process_time()
-        for _ in range(5):
-            kernel(100_000)
-        ti.sync()
-        res[name] = (time.process_time() - c) / (time.perf_counter() - w)
-    return res
+    return {name: cpu_per_wall(kernel, 100_000, 5)[1] for name, kernel in (("plain range(8)", plain),
+                                                                            ("8 x CPU_CHUNK", spread))}
 
 
 def measure_scenes(threads: int, n: int, grid: int, scenes: int, steps: int) -> dict:

@@ -39,9 +39,9 @@ def test_grid_mass_equals_particle_mass(sim):
     sim.p2g()
     # Each particle's B-spline weights sum to 1, so the blocks' grids hold exactly N particle masses,
     # each block its own share: a particle scattered twice or not at all would show here.
-    mass = sim.grid_mm.to_numpy()[..., 3].reshape(sim.cfg.p2g_blocks, -1).sum(axis=1)
     N, K = sim.cfg.n_particles, sim.cfg.p2g_blocks
     assert K > 1
+    mass = sim.grid_mm.to_numpy()[..., 3].reshape(K, -1).sum(axis=1)
     assert mass == pytest.approx([(b + 1) * N // K - b * N // K for b in range(K)], rel=1e-4)
 
 
