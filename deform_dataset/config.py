@@ -65,6 +65,9 @@ class SimConfig:
     particle_seed: int = 0  # the initial cube's particle sampling: the same in every episode
     arch: str = "cpu"  # "cpu" or "cuda"; never ti.gpu (it picks slow software Vulkan here)
     num_threads: int | None = None  # CPU threads for Taichi; None = Taichi's default
+    # Pin Taichi's CPU threads one per CPU when they number the CPUs this process may use (see
+    # sim.pin_cpu_threads: a 2-vCPU VM otherwise often runs both on one); never changes results.
+    pin_threads: bool = True
     # Particle-to-grid scatters each scene's particles in this many fixed blocks, one thread each,
     # into private grids summed in block order: results depend on it in their last bits, never on
     # num_threads. More blocks than threads lets a late-waking thread still take a share.

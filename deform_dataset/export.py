@@ -91,6 +91,7 @@ class ExportConfig:
                   "executor", "ray", "episode_range", "shard"):
             d.pop(k)
         d["sim"].pop("num_threads")
+        d["sim"].pop("pin_threads")
         return json.loads(json.dumps(d, default=str))
 
 

@@ -16,7 +16,10 @@ Each scene's result is bit-identical to simulating it alone (the per-node sums k
 see `p2g`).
 """
 
+import logging
 import math
+import os
+import threading
 from dataclasses import dataclass
 from typing import Callable
 
@@ -75,17 +78,18 @@ class GripAction:
 
 
 _TI_SETTINGS: tuple | None = None
+PINNED_THREADS: dict[int, int] = {}  # Taichi's CPU worker threads this process pinned: {thread id: CPU}
 
 
-def init_taichi(arch: str = "cpu", num_threads: int | None = None) -> None:
+def init_taichi(arch: str = "cpu", num_threads: int | None = None, pin_threads: bool = True) -> None:
     """ti.init once per process. ti.gpu is never used: here it silently picks software Vulkan."""
     global _TI_SETTINGS
-    settings = (arch, num_threads)
+    settings = (arch, num_threads, pin_threads)
     if _TI_SETTINGS == settings:
         return
     if _TI_SETTINGS is not None:
-        raise RuntimeError(f"Taichi already initialised with (arch, threads)={_TI_SETTINGS}; asked for {settings}. "
-                           "Use one setting per process.")
+        raise RuntimeError(f"Taichi already initialised with (arch, threads, pin_threads)={_TI_SETTINGS}; asked for "
+                           f"{settings}. Use one setting per process.")
     kwargs = dict(arch=ti.cpu if arch == "cpu" else ti.cuda, default_fp=ti.f32, random_seed=0,
                   offline_cache=True, log_level=ti.WARN)
     if arch == "cpu" and num_threads is not None:
@@ -93,7 +97,65 @@ def init_taichi(arch: str = "cpu", num_threads: int | None = None) -> None:
     ti.init(**kwargs)
     if arch == "cuda" and ti.lang.impl.current_cfg().arch != ti.cuda:
         raise RuntimeError("sim.arch=cuda was asked for but Taichi could not start CUDA (it fell back to CPU)")
+    PINNED_THREADS.clear()
+    if arch == "cpu" and pin_threads:
+        PINNED_THREADS.update(pin_cpu_threads(ti.lang.impl.current_cfg().cpu_max_num_threads))
     _TI_SETTINGS = settings
+
+
+def _thread_runtimes() -> dict[int, int]:
+    """{thread id: ns it has run} for this process's threads (Linux's schedstat)."""
+    out = {}
+    for tid in os.listdir("/proc/self/task"):
+        try:
+            with open(f"/proc/self/task/{tid}/schedstat") as f:
+                out[int(tid)] = int(f.read().split()[0])
+        except (OSError, ValueError, IndexError):
+            pass  # a thread that ended meanwhile
+    return out
+
+
+def pin_cpu_threads(num_threads: int, tries: int = 3) -> dict[int, int]:
+    """Pin Taichi's CPU worker threads one per CPU, as OMP_PROC_BIND does for OpenMP; -> {thread id: CPU}.
+
+    Why: on a 2-vCPU KVM guest Linux often keeps both workers on one vCPU (every kernel launch
+    wakes them, and a woken thread tends to stay near its waker), and an env step then takes
+    ~85 ms on 2 threads, as on 1, instead of ~47. Only when the workers number the CPUs this
+    process may use: then one per CPU is right whatever else runs; with fewer, the scheduler has
+    room. Taichi does not name its threads, so they are found as the ones that run a spin kernel.
+    Results do not change (they are bit-identical for any thread count); {} where not pinned.
+    """
+    cpus = sorted(os.sched_getaffinity(0))
+    if not (2 <= num_threads == len(cpus)) or not os.path.exists(f"/proc/self/task/{threading.get_native_id()}/schedstat"):
+        return {}
+    out = ti.ndarray(ti.f32, max(64, 8 * num_threads) * CPU_CHUNK)  # enough chunks for every worker to take some
+    _spin(out, 50)  # compiles outside the measured launch
+    ti.sync()
+    for _ in range(tries):
+        before = _thread_runtimes()
+        _spin(out, 400)
+        ti.sync()
+        grown = {t: ns - before.get(t, 0) for t, ns in _thread_runtimes().items() if t != threading.get_native_id()}
+        ranked = sorted(grown, key=grown.get, reverse=True)
+        workers = ranked[:num_threads]
+        top, rest = [grown[t] for t in workers], [grown[t] for t in ranked[num_threads:]] or [0]
+        # each worker took a share of the spin, and no other thread ran alongside them
+        if len(workers) == num_threads and min(top) > 0.2 * max(top) and max(rest) < 0.1 * min(top):
+            for tid, cpu in zip(workers, cpus):
+                os.sched_setaffinity(tid, {cpu})
+            return dict(zip(workers, cpus))
+    logging.getLogger(__name__).warning("could not tell Taichi's %d CPU worker threads apart; left them unpinned",
+                                        num_threads)
+    return {}
+
+
+@ti.kernel
+def _spin(out: ti.types.ndarray(dtype=ti.f32, ndim=1), n: ti.i32):
+    for i in out:
+        x = i * 1e-6
+        for _ in range(n):
+            x = ti.sin(x) * 1.0001 + 0.001
+        out[i] = x
 
 
 @ti.func
@@ -169,7 +231,7 @@ class PlasticineSim:
         self.cfg.validate()
         if not (isinstance(scenes, int) and scenes >= 1):
             raise ValueError(f"PlasticineSim(scenes={scenes!r}): expected an integer >= 1")
-        init_taichi(self.cfg.arch, self.cfg.num_threads)
+        init_taichi(self.cfg.arch, self.cfg.num_threads, self.cfg.pin_threads)
         c, n, B = self.cfg, self.cfg.grid_size, scenes
         self.scenes, self.n_particles = B, c.n_particles
         self.n, self.dx, self.dt = n, c.dx, c.resolved_dt

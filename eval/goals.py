@@ -62,7 +62,7 @@ def goal_suite(name: str, horizon: int) -> GoalSuite:
 GOAL_DEFAULTS = {"num": 5, "min_grips": 4, "max_grips": 6, "seed_base": GOAL_SEED_BASE}
 # Fields that do not change the simulated outcome or the images beyond float32 rounding (arch and
 # p2g_blocks reorder float sums): never a reason to refuse.
-IGNORED_SIM_FIELDS = {"arch", "num_threads", "p2g_blocks"}
+IGNORED_SIM_FIELDS = {"arch", "num_threads", "pin_threads", "p2g_blocks"}
 
 
 @dataclass

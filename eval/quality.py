@@ -74,8 +74,8 @@ def oracle_label(samples: int, iterations: int, prior=None, cost: str = METRIC, 
 
 
 # What pairs results per goal: the same goal seeds in the same physics (the simulator and the grips; the
-# camera changes the images, not the Chamfer distance; threads, arch and p2g blocks the time, or float order only).
-PHYSICS_KEYS, _NOT_PHYSICS = ("sim", "grip"), {"num_threads", "arch", "p2g_blocks"}
+# camera changes the images, not the Chamfer distance; threads, their pinning, arch and p2g blocks the time, or float order only).
+PHYSICS_KEYS, _NOT_PHYSICS = ("sim", "grip"), {"num_threads", "pin_threads", "arch", "p2g_blocks"}
 _NOT_SETTINGS = {"mean", "std", "per_goal", "scenes"}  # numbers, and what changes the time, not the plan
 
 

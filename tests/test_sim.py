@@ -1,6 +1,8 @@
 """Physics of the plasticine simulator, on a small configuration."""
 
+import json
 import math
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -119,6 +121,21 @@ def test_bit_identical_across_processes_and_thread_counts():
     one, two, one_again = run(1), run(2), run(1)
     assert one == one_again
     assert one == two
+
+
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="pinning needs 2 CPUs")
+def test_taichi_threads_pinned_one_per_cpu_without_changing_results():
+    """With as many threads as CPUs, each of Taichi's workers is pinned to its own CPU, and they are the
+    threads that do the simulation's work (not some idle thread of the process); unpinned, nothing is."""
+    run = lambda pin: json.loads(subprocess.run([sys.executable, "-m", "tests.sim_pinning", pin], cwd=REPO,
+                                                capture_output=True, text=True, check=True).stdout.splitlines()[-1])
+    pinned, free = run("1"), run("0")
+    cpus = sorted(os.sched_getaffinity(0))
+    assert sorted(pinned["pinned"].values()) == cpus
+    assert all(pinned["affinity"][t] == [cpu] for t, cpu in pinned["pinned"].items())
+    assert sum(pinned["ran_ns"].values()) > 10 * pinned["others_ns"] and min(pinned["ran_ns"].values()) > 0
+    assert free["pinned"] == {}
+    assert pinned["hash"] == free["hash"]
 
 
 def test_p2g_blocks_change_only_the_rounding(sim):
