@@ -2,11 +2,12 @@
 64^3 grid): us per particle per substep at 1 and 2 threads for deform-wm's simulator and the
 straightforward baseline (benchmarks/baseline_mpm.py) in the same run, seconds per grip,
 render ms per frame, the scene axis (B independent scenes in one set of kernels, as the oracle
-runs its candidates) per scene-particle at 10k and 3k particles, and the wall time of the full
-default export (skip with --skip_export, --skip_scenes). `--profile` prints instead each kernel's
+runs its candidates) per scene-particle at 10k and 3k particles, env steps on 2 threads with
+Taichi's threads pinned one per CPU (the default) against unpinned, and the wall time of the full
+default export (skip with --skip_export, --skip_scenes, --pin_rounds 0; --pinning: only that). `--profile` prints instead each kernel's
 share of an env step and how busy the two threads keep the CPU while it runs.
 
-    .venv/bin/python benchmarks/sim.py [--skip_export] [--skip_scenes] [--repeats 3] [--profile]
+    .venv/bin/python benchmarks/sim.py [--skip_export] [--skip_scenes] [--repeats 3] [--pin_rounds 3] [--pinning] [--profile]
 """
 
 import argparse
@@ -202,6 +203,44 @@ def measure_scenes(threads: int, n: int, grid: int, scenes: int, steps: int) -> 
     return {"threads": threads, "n_particles": n, "grid": grid, "scenes": scenes, "us_per_scene_particle_substep": us}
 
 
+def measure_pinning(threads: int, pin: bool, steps: int) -> dict:
+    """ms per env step after a grip, `steps` of them, with Taichi's threads pinned one per CPU or not."""
+    import taichi as ti
+
+    from deform_dataset.config import SimConfig
+    from deform_dataset.sim import PINNED_THREADS, PlasticineSim, init_taichi
+
+    init_taichi("cpu", threads, pin)
+    sim = PlasticineSim(SimConfig(num_threads=threads, pin_threads=pin))
+    sim.grip([0.0, 0.0, 0.02, 0.3])
+    ms = []
+    for _ in range(steps):
+        t = time.perf_counter()
+        sim.env_step()
+        ti.sync()
+        ms.append((time.perf_counter() - t) * 1e3)
+    return {"threads": threads, "pinned": sorted(PINNED_THREADS.values()), "ms": ms}
+
+
+def pinning_table(rounds: int, steps: int) -> None:
+    """Separate processes alternated (pinning is fixed at ti.init, and an unpinned process keeps its
+    placement for seconds at a time, so alternating within one process would not show it)."""
+    import statistics
+
+    med = {}
+    print(f"\n2 threads, Taichi's threads pinned one per CPU or not: ms per env step after a grip, "
+          f"median of {steps} per process, {rounds} processes each, alternated")
+    for rep in range(rounds):
+        for pin in (True, False):
+            r = run_child(2, f"pin:{int(pin)}", steps)
+            med.setdefault(pin, []).append(statistics.median(r["ms"]))
+            print(f"  {'pinned to CPUs ' + str(r['pinned']) if pin else 'unpinned':<24}"
+                  f"median {med[pin][-1]:6.1f}  min {min(r['ms']):6.1f}  max {max(r['ms']):6.1f}")
+    ratios = [a / b for a, b in zip(med[True], med[False])]
+    print(f"pinned / unpinned: median of the process medians {statistics.median(med[True]) / statistics.median(med[False]):.2f}x, "
+          f"paired per round {min(ratios):.2f}-{max(ratios):.2f}x")
+
+
 def run_child(threads: int, which: str, steps: int) -> dict:
     res = subprocess.run([sys.executable, __file__, "--child", which, str(threads), str(steps)], cwd=REPO,
                          capture_output=True, text=True, check=True)
@@ -216,12 +255,16 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--profile", action="store_true", help="only the per-kernel times and CPU use at 1 and 2 "
                     "threads (one scene, after a grip), --repeats times")
+    ap.add_argument("--pin_rounds", type=int, default=3, help="processes each, pinned and unpinned (0: skip)")
+    ap.add_argument("--pinning", action="store_true", help="only the pinned vs unpinned table")
     ap.add_argument("--child", nargs=3)
     args = ap.parse_args()
     if args.child:
         which, threads, steps = args.child
         if which == "profile":
             print(json.dumps(profile_kernels(int(threads), int(steps))))
+        elif which.startswith("pin:"):
+            print(json.dumps(measure_pinning(int(threads), which == "pin:1", int(steps))))
         elif which.startswith("scenes:"):  # scenes:N:GRID:B
             n, grid, scenes = map(int, which.split(":")[1:])
             print(json.dumps(measure_scenes(int(threads), n, grid, scenes, int(steps))))
@@ -242,6 +285,9 @@ def main() -> None:
                       + ", ".join(f"{k} {v:.2f}" for k, v in r["launch_length"].items()))
                 print(f"  8 heavy loop iterations, CPU time / wall: "
                       + ", ".join(f"{k} {v:.2f}" for k, v in r["few_iterations"].items()))
+        return
+    if args.pinning:
+        pinning_table(args.pin_rounds, 3 * args.steps)
         return
     rows = {}
     for rep in range(args.repeats):  # interleaved, so load changes hit both implementations alike
@@ -277,6 +323,8 @@ def main() -> None:
             print(f"{n} particles: {many} scenes vs 1, 1 thread {b[(1, 1)] / b[(1, many)]:.2f}x, "
                   f"2 threads {b[(2, 1)] / b[(2, many)]:.2f}x; 2 threads vs 1 at {many} scenes "
                   f"{b[(1, many)] / b[(2, many)]:.2f}x, at 1 scene {b[(1, 1)] / b[(2, 1)]:.2f}x")
+    if args.pin_rounds:
+        pinning_table(args.pin_rounds, 3 * args.steps)
     if not args.skip_export:
         out = Path(tempfile.mkdtemp()) / "bench_export"
         t = time.time()

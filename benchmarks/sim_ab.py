@@ -23,11 +23,11 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parent.parent
 
 
-def load_sim_module(name: str, path: Path, settings: tuple):
+def load_sim_module(name: str, path: Path):
     spec = importlib.util.spec_from_file_location(name, path)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
-    module._TI_SETTINGS = settings  # Taichi is initialised once per process, by the working tree's module
+    module.init_taichi = lambda *args: None  # Taichi is initialised once per process, by deform_dataset.sim
     return module
 
 
@@ -51,8 +51,8 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         old_path = Path(tmp) / "sim_old.py"
         old_path.write_text(show.stdout)
-        versions = {args.old: load_sim_module("sim_old", old_path, ("cpu", args.threads)),
-                    "working tree": load_sim_module("sim_new", REPO / "deform_dataset" / "sim.py", ("cpu", args.threads))}
+        versions = {args.old: load_sim_module("sim_old", old_path),
+                    "working tree": load_sim_module("sim_new", REPO / "deform_dataset" / "sim.py")}
         sims = {k: m.PlasticineSim(cfg) for k, m in versions.items()}
         for k, sim in sims.items():  # deformed, partly yielding material: the SVD's realistic case
             sim.grip(versions[k].GripAction(0.0, 0.0, 0.02, 0.3))
