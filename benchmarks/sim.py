@@ -208,23 +208,27 @@ def measure_pinning(threads: int, pin: bool, steps: int) -> dict:
     import taichi as ti
 
     from deform_dataset.config import SimConfig
-    from deform_dataset.sim import PINNED_THREADS, PlasticineSim, init_taichi
+    from deform_dataset.sim import PINNED_THREADS, PlasticineSim, _thread_runtimes, init_taichi
 
     init_taichi("cpu", threads, pin)
     sim = PlasticineSim(SimConfig(num_threads=threads, pin_threads=pin))
     sim.grip([0.0, 0.0, 0.02, 0.3])
-    ms = []
+    ms, before, start = [], _thread_runtimes(), time.perf_counter()
     for _ in range(steps):
         t = time.perf_counter()
         sim.env_step()
         ti.sync()
         ms.append((time.perf_counter() - t) * 1e3)
-    return {"threads": threads, "pinned": sorted(PINNED_THREADS.values()), "ms": ms}
+    wall, ran = time.perf_counter() - start, _thread_runtimes()
+    busy = sorted(((ns - before.get(t, 0)) / 1e9 / wall for t, ns in ran.items() if t != os.getpid()), reverse=True)
+    return {"threads": threads, "pinned": sorted(PINNED_THREADS.values()), "ms": ms, "busy": busy[:threads]}
 
 
 def pinning_table(rounds: int, steps: int) -> None:
     """Separate processes alternated (pinning is fixed at ti.init, and an unpinned process keeps its
-    placement for seconds at a time, so alternating within one process would not show it)."""
+    placement for seconds at a time, so alternating within one process would not show it). The
+    workers' busy shares tell the two causes of a slow process apart: ~0.5 each is two workers on
+    one CPU; ~0.8 each with slow steps is a host that gives the vCPUs less."""
     import statistics
 
     med = {}
@@ -235,7 +239,8 @@ def pinning_table(rounds: int, steps: int) -> None:
             r = run_child(2, f"pin:{int(pin)}", steps)
             med.setdefault(pin, []).append(statistics.median(r["ms"]))
             print(f"  {'pinned to CPUs ' + str(r['pinned']) if pin else 'unpinned':<24}"
-                  f"median {med[pin][-1]:6.1f}  min {min(r['ms']):6.1f}  max {max(r['ms']):6.1f}")
+                  f"median {med[pin][-1]:6.1f}  min {min(r['ms']):6.1f}  max {max(r['ms']):6.1f}   "
+                  f"workers busy {' / '.join(f'{b:.2f}' for b in r['busy'])} of the wall time")
     ratios = [a / b for a, b in zip(med[True], med[False])]
     print(f"pinned / unpinned: median of the process medians {statistics.median(med[True]) / statistics.median(med[False]):.2f}x, "
           f"paired per round {min(ratios):.2f}-{max(ratios):.2f}x")
