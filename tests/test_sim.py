@@ -138,6 +138,26 @@ def test_taichi_threads_pinned_one_per_cpu_without_changing_results():
     assert pinned["hash"] == free["hash"]
 
 
+def test_pinning_refuses_threads_it_cannot_tell_apart(sim, monkeypatch, caplog):
+    """Error handling: Taichi's workers are found by how long each thread ran during a spin kernel
+    (faked here). A third thread that ran as long as they did means they cannot be told apart: then
+    nothing is pinned and a warning says so; a clear pair is pinned one per CPU."""
+    from deform_dataset import sim as sim_module
+
+    cpus = [0, 1]  # faked too, like the pinning itself
+    monkeypatch.setattr(sim_module.os, "sched_getaffinity", lambda pid: set(cpus))
+    pinned = []
+    monkeypatch.setattr(sim_module.os, "sched_setaffinity", lambda tid, mask: pinned.append((tid, mask)))
+    for ran, expected in (({101: 90, 102: 80, 103: 85}, {}), ({101: 90, 102: 80, 103: 2}, {101: cpus[0], 102: cpus[1]})):
+        calls = iter([{t: 0 for t in ran}, ran] * 3)
+        monkeypatch.setattr(sim_module, "_thread_runtimes", lambda: next(calls))
+        pinned.clear()
+        caplog.clear()
+        assert sim_module.pin_cpu_threads(2) == expected
+        assert pinned == [(t, {c}) for t, c in expected.items()]
+        assert ("could not tell" in caplog.text) == (not expected)
+
+
 def test_p2g_blocks_change_only_the_rounding(sim):
     """The block count fixes each node's summation order, so it may move results in float32's last
     bits and no further: a block whose grid went unsummed or was summed twice would move them by cm."""
