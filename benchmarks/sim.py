@@ -4,8 +4,9 @@ straightforward baseline (benchmarks/baseline_mpm.py) in the same run, seconds p
 render ms per frame, the scene axis (B independent scenes in one set of kernels, as the oracle
 runs its candidates) per scene-particle at 10k and 3k particles, env steps on 2 threads with
 Taichi's threads pinned one per CPU (the default) against unpinned, and the wall time of the full
-default export (skip with --skip_export, --skip_scenes, --pin_rounds 0; --pinning: only that). `--profile` prints instead each kernel's
-share of an env step and how busy the two threads keep the CPU while it runs.
+default export (skip with --skip_export, --skip_scenes, --pin_rounds 0; --pinning: only that).
+`--profile` prints instead each kernel's share of an env step and how busy the two threads keep
+the CPU while it runs.
 
     .venv/bin/python benchmarks/sim.py [--skip_export] [--skip_scenes] [--repeats 3] [--pin_rounds 3] [--pinning] [--profile]
 """

@@ -121,6 +121,8 @@ class SimConfig:
             raise ValueError(f"sim.arch={self.arch!r}: expected 'cpu' or 'cuda'")
         if self.num_threads is not None and self.num_threads < 1:
             raise ValueError(f"sim.num_threads={self.num_threads}: expected >= 1")
+        if not isinstance(self.pin_threads, bool):
+            raise ValueError(f"sim.pin_threads={self.pin_threads!r}: expected true or false")
 
 
 @dataclass

@@ -125,8 +125,8 @@ def pin_cpu_threads(num_threads: int, tries: int = 3) -> dict[int, int]:
     room. Taichi does not name its threads, so they are found as the ones that run a spin kernel.
     Results do not change (they are bit-identical for any thread count); {} where not pinned.
     """
-    cpus = sorted(os.sched_getaffinity(0))
-    if not (2 <= num_threads == len(cpus)) or not os.path.exists(f"/proc/self/task/{threading.get_native_id()}/schedstat"):
+    cpus, me = sorted(os.sched_getaffinity(0)), threading.get_native_id()  # me: the launching thread, not a worker
+    if not (2 <= num_threads == len(cpus)) or not os.path.exists(f"/proc/self/task/{me}/schedstat"):
         return {}
     out = ti.ndarray(ti.f32, max(64, 8 * num_threads) * CPU_CHUNK)  # enough chunks for every worker to take some
     _spin(out, 50)  # compiles outside the measured launch
@@ -135,7 +135,7 @@ def pin_cpu_threads(num_threads: int, tries: int = 3) -> dict[int, int]:
         before = _thread_runtimes()
         _spin(out, 400)
         ti.sync()
-        grown = {t: ns - before.get(t, 0) for t, ns in _thread_runtimes().items() if t != threading.get_native_id()}
+        grown = {t: ns - before.get(t, 0) for t, ns in _thread_runtimes().items() if t != me}
         ranked = sorted(grown, key=grown.get, reverse=True)
         workers = ranked[:num_threads]
         top, rest = [grown[t] for t in workers], [grown[t] for t in ranked[num_threads:]] or [0]

@@ -298,6 +298,8 @@ def test_bad_configurations_are_refused_with_the_limit():
         SimConfig(material=MaterialConfig(poisson_ratio=0.5)).validate()
     with pytest.raises(ValueError, match=r"sim.p2g_blocks=0: expected an integer in 1..64"):
         SimConfig(p2g_blocks=0).validate()
+    with pytest.raises(ValueError, match=r"sim.pin_threads='yes': expected true or false"):
+        SimConfig(pin_threads="yes").validate()
     assert SimConfig().resolved_dt < SimConfig().dt_limit
     # Stiffer material, smaller limit: dt follows the stability rule, not a constant.
     assert SimConfig(material=MaterialConfig(youngs_modulus=2e4)).dt_limit == pytest.approx(SimConfig().dt_limit / 2)
