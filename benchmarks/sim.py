@@ -3,7 +3,8 @@
 straightforward baseline (benchmarks/baseline_mpm.py) in the same run, seconds per grip,
 render ms per frame, the scene axis (B independent scenes in one set of kernels, as the oracle
 runs its candidates) per scene-particle at 10k and 3k particles, env steps on 2 threads with
-Taichi's threads pinned one per CPU (the default) against unpinned, and the wall time of the full
+Taichi's threads pinned one per CPU (sim.pin_threads=always) against unpinned (never; the default
+auto pins a lone process), and the wall time of the full
 default export (skip with --skip_export, --skip_scenes, --pin_rounds 0; --pinning: only that).
 `--profile` prints instead each kernel's share of an env step and how busy the two threads keep
 the CPU while it runs.
@@ -211,8 +212,9 @@ def measure_pinning(threads: int, pin: bool, steps: int) -> dict:
     from deform_dataset.config import SimConfig
     from deform_dataset.sim import PINNED_THREADS, PlasticineSim, _thread_runtimes, init_taichi
 
-    init_taichi("cpu", threads, pin)
-    sim = PlasticineSim(SimConfig(num_threads=threads, pin_threads=pin))
+    mode = "always" if pin else "never"
+    init_taichi("cpu", threads, mode)
+    sim = PlasticineSim(SimConfig(num_threads=threads, pin_threads=mode))
     sim.grip([0.0, 0.0, 0.02, 0.3])
     ms, before, start = [], _thread_runtimes(), time.perf_counter()
     for _ in range(steps):

@@ -13,6 +13,8 @@ import typing
 from dataclasses import dataclass, field
 
 
+PIN_THREADS = ("auto", "always", "never")  # SimConfig.pin_threads
+
 @dataclass
 class MaterialConfig:
     """PlasticineLab's plasticine: fixed-corotated elasticity + von Mises on the Hencky strain."""
@@ -66,8 +68,10 @@ class SimConfig:
     arch: str = "cpu"  # "cpu" or "cuda"; never ti.gpu (it picks slow software Vulkan here)
     num_threads: int | None = None  # CPU threads for Taichi; None = Taichi's default
     # Pin Taichi's CPU threads one per CPU when they number the CPUs this process may use (see
-    # sim.pin_cpu_threads: a 2-vCPU VM otherwise often runs both on one); never changes results.
-    pin_threads: bool = True
+    # sim.pin_cpu_threads: a 2-vCPU VM otherwise often runs both on one): "auto" only when those
+    # CPUs are otherwise idle at ti.init (pinned threads cannot step aside for another busy
+    # process), "always", or "never". Never changes results.
+    pin_threads: str = "auto"
     # Particle-to-grid scatters each scene's particles in this many fixed blocks, one thread each,
     # into private grids summed in block order: results depend on it in their last bits, never on
     # num_threads. More blocks than threads lets a late-waking thread still take a share.
@@ -121,8 +125,8 @@ class SimConfig:
             raise ValueError(f"sim.arch={self.arch!r}: expected 'cpu' or 'cuda'")
         if self.num_threads is not None and self.num_threads < 1:
             raise ValueError(f"sim.num_threads={self.num_threads}: expected >= 1")
-        if not isinstance(self.pin_threads, bool):
-            raise ValueError(f"sim.pin_threads={self.pin_threads!r}: expected true or false")
+        if self.pin_threads not in PIN_THREADS:
+            raise ValueError(f"sim.pin_threads={self.pin_threads!r}: expected one of {PIN_THREADS}")
 
 
 @dataclass

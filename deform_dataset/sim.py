@@ -20,6 +20,7 @@ import logging
 import math
 import os
 import threading
+import time
 from dataclasses import dataclass
 from typing import Callable
 
@@ -81,7 +82,7 @@ _TI_SETTINGS: tuple | None = None
 PINNED_THREADS: dict[int, int] = {}  # Taichi's CPU worker threads this process pinned: {thread id: CPU}
 
 
-def init_taichi(arch: str = "cpu", num_threads: int | None = None, pin_threads: bool = True) -> None:
+def init_taichi(arch: str = "cpu", num_threads: int | None = None, pin_threads: str = "auto") -> None:
     """ti.init once per process. ti.gpu is never used: here it silently picks software Vulkan."""
     global _TI_SETTINGS
     settings = (arch, num_threads, pin_threads)
@@ -98,8 +99,9 @@ def init_taichi(arch: str = "cpu", num_threads: int | None = None, pin_threads: 
     if arch == "cuda" and ti.lang.impl.current_cfg().arch != ti.cuda:
         raise RuntimeError("sim.arch=cuda was asked for but Taichi could not start CUDA (it fell back to CPU)")
     PINNED_THREADS.clear()
-    if arch == "cpu" and pin_threads:
-        PINNED_THREADS.update(pin_cpu_threads(ti.lang.impl.current_cfg().cpu_max_num_threads))
+    if arch == "cpu" and pin_threads != "never":
+        PINNED_THREADS.update(pin_cpu_threads(ti.lang.impl.current_cfg().cpu_max_num_threads,
+                                              only_if_idle=pin_threads == "auto"))
     _TI_SETTINGS = settings
 
 
@@ -115,18 +117,37 @@ def _thread_runtimes() -> dict[int, int]:
     return out
 
 
-def pin_cpu_threads(num_threads: int, tries: int = 3) -> dict[int, int]:
+def others_cpu_use(seconds: float = 0.2) -> float:
+    """CPUs' worth of time that other processes used over the next `seconds` (this one sleeps)."""
+    def busy_and_own():
+        with open("/proc/stat") as f:
+            cpu = [int(v) for v in f.readline().split()[1:]]
+        with open("/proc/self/stat") as f:
+            own = f.read().rsplit(")", 1)[1].split()
+        return sum(cpu) - cpu[3] - cpu[4], int(own[11]) + int(own[12])  # all but idle and iowait; utime + stime
+
+    (busy0, own0), t0 = busy_and_own(), time.perf_counter()
+    time.sleep(seconds)
+    (busy1, own1), t1 = busy_and_own(), time.perf_counter()
+    return ((busy1 - busy0) - (own1 - own0)) / os.sysconf("SC_CLK_TCK") / (t1 - t0)
+
+
+def pin_cpu_threads(num_threads: int, only_if_idle: bool = True, tries: int = 3) -> dict[int, int]:
     """Pin Taichi's CPU worker threads one per CPU, as OMP_PROC_BIND does for OpenMP; -> {thread id: CPU}.
 
     Why: on a 2-vCPU KVM guest Linux often keeps both workers on one vCPU (every kernel launch
     wakes them, and a woken thread tends to stay near its waker), and an env step then takes
     ~85 ms on 2 threads, as on 1, instead of ~47. Only when the workers number the CPUs this
-    process may use: then one per CPU is right whatever else runs; with fewer, the scheduler has
-    room. Taichi does not name its threads, so they are found as the ones that run a spin kernel.
+    process may use (with fewer, the scheduler has room), and with ``only_if_idle`` only when no
+    other process keeps those CPUs busy: two 2-thread simulators at once ran 1.2x slower pinned,
+    since a pinned worker cannot step aside from a busy CPU. Taichi does not name its threads, so
+    they are found as the ones that run a spin kernel.
     Results do not change (they are bit-identical for any thread count); {} where not pinned.
     """
     cpus, me = sorted(os.sched_getaffinity(0)), threading.get_native_id()  # me: the launching thread, not a worker
     if not (2 <= num_threads == len(cpus)) or not os.path.exists(f"/proc/self/task/{me}/schedstat"):
+        return {}
+    if only_if_idle and others_cpu_use() > 0.25:
         return {}
     out = ti.ndarray(ti.f32, max(64, 8 * num_threads) * CPU_CHUNK)  # enough chunks for every worker to take some
     _spin(out, 50)  # compiles outside the measured launch

@@ -1,4 +1,4 @@
-"""In a fresh process: one episode with Taichi's threads pinned or not (argv[1] = 1 / 0), printing a
+"""In a fresh process: one episode with sim.pin_threads = argv[1] ("always" / "never"), printing a
 JSON line of the pinned threads, each one's CPU affinity and run time during the episode, the most any other
 thread but the main one ran, and a hash
 of the particles (pinning tests)."""
@@ -14,7 +14,7 @@ from deform_dataset.episodes import simulate_episode
 from tests.sim_fixtures import tiny_render
 
 cpus = len(os.sched_getaffinity(0))
-sim = S.PlasticineSim(SimConfig(n_particles=2000, grid_size=32, num_threads=cpus, pin_threads=sys.argv[1] == "1"),
+sim = S.PlasticineSim(SimConfig(n_particles=2000, grid_size=32, num_threads=cpus, pin_threads=sys.argv[1]),
                       render=tiny_render())
 before = S._thread_runtimes()
 episode = simulate_episode(sim, seed=5, grips=1, render=tiny_render())

@@ -5,6 +5,7 @@ import math
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -129,7 +130,7 @@ def test_taichi_threads_pinned_one_per_cpu_without_changing_results():
     threads that do the simulation's work (not some idle thread of the process); unpinned, nothing is."""
     run = lambda pin: json.loads(subprocess.run([sys.executable, "-m", "tests.sim_pinning", pin], cwd=REPO,
                                                 capture_output=True, text=True, check=True).stdout.splitlines()[-1])
-    pinned, free = run("1"), run("0")
+    pinned, free = run("always"), run("never")
     cpus = sorted(os.sched_getaffinity(0))
     assert sorted(pinned["pinned"].values()) == cpus
     assert all(pinned["affinity"][t] == [cpu] for t, cpu in pinned["pinned"].items())
@@ -153,9 +154,27 @@ def test_pinning_refuses_threads_it_cannot_tell_apart(sim, monkeypatch, caplog):
         monkeypatch.setattr(sim_module, "_thread_runtimes", lambda: next(calls))
         pinned.clear()
         caplog.clear()
-        assert sim_module.pin_cpu_threads(2) == expected
+        assert sim_module.pin_cpu_threads(2, only_if_idle=False) == expected
         assert pinned == [(t, {c}) for t, c in expected.items()]
         assert ("could not tell" in caplog.text) == (not expected)
+
+
+def test_auto_pinning_steps_aside_for_another_busy_process(sim, monkeypatch):
+    """sim.pin_threads="auto" pins only when no other process keeps the CPUs busy: a spinning child
+    process counts as about one CPU's worth, and pin_cpu_threads then pins nothing."""
+    from deform_dataset import sim as sim_module
+
+    spinner = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    try:
+        time.sleep(0.3)
+        assert sim_module.others_cpu_use(0.5) > 0.5
+    finally:
+        spinner.kill()
+        spinner.wait()
+    monkeypatch.setattr(sim_module.os, "sched_getaffinity", lambda pid: {0, 1})
+    monkeypatch.setattr(sim_module.os, "sched_setaffinity", lambda tid, mask: pytest.fail("pinned while busy"))
+    monkeypatch.setattr(sim_module, "others_cpu_use", lambda seconds=0.2: 1.0)
+    assert sim_module.pin_cpu_threads(2) == {}
 
 
 def test_p2g_blocks_change_only_the_rounding(sim):
@@ -298,7 +317,7 @@ def test_bad_configurations_are_refused_with_the_limit():
         SimConfig(material=MaterialConfig(poisson_ratio=0.5)).validate()
     with pytest.raises(ValueError, match=r"sim.p2g_blocks=0: expected an integer in 1..64"):
         SimConfig(p2g_blocks=0).validate()
-    with pytest.raises(ValueError, match=r"sim.pin_threads='yes': expected true or false"):
+    with pytest.raises(ValueError, match=r"sim.pin_threads='yes': expected one of \('auto', 'always', 'never'\)"):
         SimConfig(pin_threads="yes").validate()
     assert SimConfig().resolved_dt < SimConfig().dt_limit
     # Stiffer material, smaller limit: dt follows the stability rule, not a constant.
