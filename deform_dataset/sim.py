@@ -139,8 +139,8 @@ def pin_cpu_threads(num_threads: int, only_if_idle: bool = True, tries: int = 3)
     wakes them, and a woken thread tends to stay near its waker), and an env step then takes
     ~85 ms on 2 threads, as on 1, instead of ~47. Only when the workers number the CPUs this
     process may use (with fewer, the scheduler has room), and with ``only_if_idle`` only when no
-    other process keeps those CPUs busy: two 2-thread simulators at once ran 1.2x slower pinned,
-    since a pinned worker cannot step aside from a busy CPU. Taichi does not name its threads, so
+    other process keeps those CPUs busy: two 2-thread simulators at once ran slower pinned (median
+    114 vs 106 ms per env step over 8 processes each), since a pinned worker cannot step aside. Taichi does not name its threads, so
     they are found as the ones that run a spin kernel.
     Results do not change (they are bit-identical for any thread count); {} where not pinned.
     """
