@@ -107,21 +107,6 @@ def profile_kernels(threads: int, steps: int) -> dict:
             "few_iterations": few_heavy_iterations()}
 
 
-def spin_func():
-    """A ti.func of pure compute, no memory traffic: n dependent sin steps from a seed (imported
-    lazily, as everywhere here, so that the parent process never loads Taichi)."""
-    import taichi as ti
-
-    @ti.func
-    def spin_value(seed, n):
-        x = seed * 1e-4
-        for _ in range(n):
-            x = ti.sin(x) * 1.0001 + 0.001
-        return x
-
-    return spin_value
-
-
 def cpu_per_wall(kernel, n: int, reps: int) -> tuple[float, float]:
     """Wall seconds per launch of kernel(n) after a warm-up, and the process's CPU time / wall."""
     import taichi as ti
@@ -139,18 +124,14 @@ def cpu_per_wall(kernel, n: int, reps: int) -> tuple[float, float]:
 def launch_length() -> dict:
     """CPU time / wall of one pure-compute kernel (10k independent iterations, no memory traffic)
     by its length: how long a launch must run before Taichi's second worker thread joins it."""
-    import taichi as ti
+    import taichi as ti  # imported lazily, as everywhere here, so that the parent process never loads Taichi
 
-    out, spin_value = ti.field(ti.f32, 10_000), spin_func()
+    from deform_dataset.sim import spin_kernel
 
-    @ti.kernel
-    def spin(n: ti.i32):
-        for i in out:
-            out[i] = spin_value(i, n)
-
+    out = ti.ndarray(ti.f32, 10_000)
     res = {}
     for n in (2, 20, 200, 2000):
-        wall, ratio = cpu_per_wall(spin, n, max(3, 2000 // n))
+        wall, ratio = cpu_per_wall(lambda n: spin_kernel(out, n), n, max(3, 2000 // n))
         res[f"{wall * 1e3:.2f} ms"] = ratio
     return res
 
@@ -161,9 +142,9 @@ def few_heavy_iterations() -> dict:
     least 512 iterations at a time, so the plain loop runs on one thread (why p2g spreads its blocks)."""
     import taichi as ti
 
-    from deform_dataset.sim import CPU_CHUNK
+    from deform_dataset.sim import CPU_CHUNK, spin_value
 
-    out, spin_value = ti.field(ti.f32, 8), spin_func()
+    out = ti.field(ti.f32, 8)
 
     @ti.kernel
     def plain(n: ti.i32):
@@ -210,19 +191,19 @@ def measure_pinning(threads: int, pin: bool, steps: int) -> dict:
     import taichi as ti
 
     from deform_dataset.config import SimConfig
-    from deform_dataset.sim import PINNED_THREADS, PlasticineSim, _thread_runtimes, init_taichi
+    from deform_dataset.sim import PINNED_THREADS, PlasticineSim, thread_runtimes, init_taichi
 
     mode = "always" if pin else "never"
     init_taichi("cpu", threads, mode)
     sim = PlasticineSim(SimConfig(num_threads=threads, pin_threads=mode))
     sim.grip([0.0, 0.0, 0.02, 0.3])
-    ms, before, start = [], _thread_runtimes(), time.perf_counter()
+    ms, before, start = [], thread_runtimes(), time.perf_counter()
     for _ in range(steps):
         t = time.perf_counter()
         sim.env_step()
         ti.sync()
         ms.append((time.perf_counter() - t) * 1e3)
-    wall, ran = time.perf_counter() - start, _thread_runtimes()
+    wall, ran = time.perf_counter() - start, thread_runtimes()
     busy = sorted(((ns - before.get(t, 0)) / 1e9 / wall for t, ns in ran.items() if t != os.getpid()), reverse=True)
     return {"threads": threads, "pinned": sorted(PINNED_THREADS.values()), "ms": ms, "busy": busy[:threads]}
 

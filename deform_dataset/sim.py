@@ -105,7 +105,7 @@ def init_taichi(arch: str = "cpu", num_threads: int | None = None, pin_threads: 
     _TI_SETTINGS = settings
 
 
-def _thread_runtimes() -> dict[int, int]:
+def thread_runtimes() -> dict[int, int]:
     """{thread id: ns it has run} for this process's threads (Linux's schedstat)."""
     out = {}
     for tid in os.listdir("/proc/self/task"):
@@ -150,13 +150,13 @@ def pin_cpu_threads(num_threads: int, only_if_idle: bool = True, tries: int = 3)
     if only_if_idle and others_cpu_use() > 0.25:
         return {}
     out = ti.ndarray(ti.f32, max(64, 8 * num_threads) * CPU_CHUNK)  # enough chunks for every worker to take some
-    _spin(out, 50)  # compiles outside the measured launch
+    spin_kernel(out, 50)  # compiles outside the measured launch
     ti.sync()
     for _ in range(tries):
-        before = _thread_runtimes()
-        _spin(out, 400)
+        before = thread_runtimes()
+        spin_kernel(out, 400)
         ti.sync()
-        grown = {t: ns - before.get(t, 0) for t, ns in _thread_runtimes().items() if t != me}
+        grown = {t: ns - before.get(t, 0) for t, ns in thread_runtimes().items() if t != me}
         ranked = sorted(grown, key=grown.get, reverse=True)
         workers = ranked[:num_threads]
         top, rest = [grown[t] for t in workers], [grown[t] for t in ranked[num_threads:]] or [0]
@@ -170,13 +170,20 @@ def pin_cpu_threads(num_threads: int, only_if_idle: bool = True, tries: int = 3)
     return {}
 
 
+@ti.func
+def spin_value(seed, n):
+    """Pure compute, no memory traffic: n dependent sin steps from a seed."""
+    x = seed * 1e-4
+    for _ in range(n):
+        x = ti.sin(x) * 1.0001 + 0.001
+    return x
+
+
 @ti.kernel
-def _spin(out: ti.types.ndarray(dtype=ti.f32, ndim=1), n: ti.i32):
+def spin_kernel(out: ti.types.ndarray(dtype=ti.f32, ndim=1), n: ti.i32):
+    """n sin steps per element of out: work that every CPU thread takes a share of."""
     for i in out:
-        x = i * 1e-6
-        for _ in range(n):
-            x = ti.sin(x) * 1.0001 + 0.001
-        out[i] = x
+        out[i] = spin_value(i, n)
 
 
 @ti.func

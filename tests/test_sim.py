@@ -151,7 +151,7 @@ def test_pinning_refuses_threads_it_cannot_tell_apart(sim, monkeypatch, caplog):
     monkeypatch.setattr(sim_module.os, "sched_setaffinity", lambda tid, mask: pinned.append((tid, mask)))
     for ran, expected in (({101: 90, 102: 80, 103: 85}, {}), ({101: 90, 102: 80, 103: 2}, {101: cpus[0], 102: cpus[1]})):
         calls = iter([{t: 0 for t in ran}, ran] * 3)
-        monkeypatch.setattr(sim_module, "_thread_runtimes", lambda: next(calls))
+        monkeypatch.setattr(sim_module, "thread_runtimes", lambda: next(calls))
         pinned.clear()
         caplog.clear()
         assert sim_module.pin_cpu_threads(2, only_if_idle=False) == expected
