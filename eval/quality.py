@@ -41,7 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
-from eval.goals import SUITE_NAMES, goal_suite
+from eval.goals import IGNORED_SIM_FIELDS, SUITE_NAMES, goal_suite
 
 METRIC = "chamfer_l2"
 _SEED = re.compile(r"_s(eed)?\d+$")
@@ -74,8 +74,8 @@ def oracle_label(samples: int, iterations: int, prior=None, cost: str = METRIC, 
 
 
 # What pairs results per goal: the same goal seeds in the same physics (the simulator and the grips; the
-# camera changes the images, not the Chamfer distance; threads, their pinning, arch and p2g blocks the time, or float order only).
-PHYSICS_KEYS, _NOT_PHYSICS = ("sim", "grip"), {"num_threads", "pin_threads", "arch", "p2g_blocks"}
+# camera changes the images, not the Chamfer distance; IGNORED_SIM_FIELDS change the time, or float order only).
+PHYSICS_KEYS = ("sim", "grip")
 _NOT_SETTINGS = {"mean", "std", "per_goal", "scenes"}  # numbers, and what changes the time, not the plan
 
 
@@ -120,7 +120,7 @@ def collect_by_suite(all_results: list[dict]) -> dict[str, dict]:
         name, src = suite_name(res), source(res)
         entry = suites.setdefault(name, {"seeds": set(), "methods": {}, "traces": {}, "per_grip": {}})
         entry["seeds"] |= set(res["goal_set"]["seeds"])
-        physics = {k: {f: x for f, x in v.items() if f not in _NOT_PHYSICS}
+        physics = {k: {f: x for f, x in v.items() if f not in IGNORED_SIM_FIELDS}
                    for k, v in res.get("config", {}).items() if k in PHYSICS_KEYS}
         if physics:
             first = physics_of.setdefault(name, (physics, src))
