@@ -147,7 +147,9 @@ def pin_cpu_threads(num_threads: int, only_if_idle: bool = True, tries: int = 3)
     cpus, me = sorted(os.sched_getaffinity(0)), threading.get_native_id()  # me: the launching thread, not a worker
     if not (2 <= num_threads == len(cpus)) or not os.path.exists(f"/proc/self/task/{me}/schedstat"):
         return {}
-    if only_if_idle and others_cpu_use() > 0.25:
+    if only_if_idle and (busy := others_cpu_use()) > 0.25:
+        logging.getLogger(__name__).info("left Taichi's %d CPU workers unpinned: other processes kept %.2f CPUs busy "
+                                         "(sim.pin_threads=auto; 'always' pins them anyway)", num_threads, busy)
         return {}
     out = ti.ndarray(ti.f32, max(64, 8 * num_threads) * CPU_CHUNK)  # enough chunks for every worker to take some
     spin_kernel(out, 50)  # compiles outside the measured launch
@@ -164,6 +166,7 @@ def pin_cpu_threads(num_threads: int, only_if_idle: bool = True, tries: int = 3)
         if len(workers) == num_threads and min(top) > 0.2 * max(top) and max(rest) < 0.1 * min(top):
             for tid, cpu in zip(workers, cpus):
                 os.sched_setaffinity(tid, {cpu})
+            logging.getLogger(__name__).info("pinned Taichi's CPU workers one per CPU: %s", dict(zip(workers, cpus)))
             return dict(zip(workers, cpus))
     logging.getLogger(__name__).warning("could not tell Taichi's %d CPU worker threads apart; left them unpinned",
                                         num_threads)

@@ -1,6 +1,7 @@
 """Physics of the plasticine simulator, on a small configuration."""
 
 import json
+import logging
 import math
 import os
 import subprocess
@@ -149,6 +150,7 @@ def test_pinning_refuses_threads_it_cannot_tell_apart(sim, monkeypatch, caplog):
     monkeypatch.setattr(sim_module.os, "sched_getaffinity", lambda pid: set(cpus))
     pinned = []
     monkeypatch.setattr(sim_module.os, "sched_setaffinity", lambda tid, mask: pinned.append((tid, mask)))
+    caplog.set_level(logging.INFO, logger="deform_dataset.sim")
     for ran, expected in (({101: 90, 102: 80, 103: 85}, {}), ({101: 90, 102: 80, 103: 2}, {101: cpus[0], 102: cpus[1]})):
         calls = iter([{t: 0 for t in ran}, ran] * 3)
         monkeypatch.setattr(sim_module, "thread_runtimes", lambda: next(calls))
@@ -157,11 +159,12 @@ def test_pinning_refuses_threads_it_cannot_tell_apart(sim, monkeypatch, caplog):
         assert sim_module.pin_cpu_threads(2, only_if_idle=False) == expected
         assert pinned == [(t, {c}) for t, c in expected.items()]
         assert ("could not tell" in caplog.text) == (not expected)
+        assert ("pinned Taichi's CPU workers one per CPU" in caplog.text) == bool(expected)
 
 
-def test_auto_pinning_steps_aside_for_another_busy_process(sim, monkeypatch):
+def test_auto_pinning_steps_aside_for_another_busy_process(sim, monkeypatch, caplog):
     """sim.pin_threads="auto" pins only when no other process keeps the CPUs busy: a spinning child
-    process counts as about one CPU's worth, and pin_cpu_threads then pins nothing."""
+    process counts as about one CPU's worth, and pin_cpu_threads then pins nothing and says why."""
     from deform_dataset import sim as sim_module
 
     spinner = subprocess.Popen([sys.executable, "-c", "while True: pass"])
@@ -174,7 +177,9 @@ def test_auto_pinning_steps_aside_for_another_busy_process(sim, monkeypatch):
     monkeypatch.setattr(sim_module.os, "sched_getaffinity", lambda pid: {0, 1})
     monkeypatch.setattr(sim_module.os, "sched_setaffinity", lambda tid, mask: pytest.fail("pinned while busy"))
     monkeypatch.setattr(sim_module, "others_cpu_use", lambda seconds=0.2: 1.0)
-    assert sim_module.pin_cpu_threads(2) == {}
+    with caplog.at_level(logging.INFO, logger="deform_dataset.sim"):
+        assert sim_module.pin_cpu_threads(2) == {}
+    assert "left Taichi's 2 CPU workers unpinned: other processes kept 1.00 CPUs busy" in caplog.text
 
 
 def test_p2g_blocks_change_only_the_rounding(sim):
