@@ -43,7 +43,7 @@ class ExportConfig:
     val_episodes: int = 10  # the last ones
     grips: int = 3
     seed: int = 0  # episode i uses seed + i
-    workers: int = 1  # simulation processes; any count gives the same bytes
+    workers: int | None = None  # simulation processes (None: one per CPU, see resolved_workers); any count gives the same bytes
     executor: str = "local"  # "local": --workers processes; "ray": one Ray task per episode (same bytes)
     ray: RayArgs = field(default_factory=RayArgs)
     episode_range: str | None = None  # "a:b": write only episodes a..b-1, a shard for deform-merge
@@ -78,11 +78,24 @@ class ExportConfig:
             raise ValueError(f"--val_episodes={self.val_episodes}: expected in [0, episodes={self.episodes})")
         if self.grips < 1:
             raise ValueError(f"--grips={self.grips}: expected >= 1")
-        if self.workers < 1:
-            raise ValueError(f"--workers={self.workers}: expected >= 1")
+        if self.workers is not None and self.workers < 1:
+            raise ValueError(f"--workers={self.workers}: expected >= 1 (or leave it out: one per CPU)")
         if self.render.out_size % 14:
             raise ValueError(f"--render.out_size={self.render.out_size}: expected a multiple of 14 (ViT patches)")
         check_executor(self.executor, self.ray)
+
+    @property
+    def resolved_workers(self) -> int:
+        """--workers, or by default as many as the CPUs this process may use hold at sim.num_threads
+        (1 unless set) each: one-thread processes keep a core busy each, where one Taichi process
+        does not (2 cores, 4 episodes: simulate 38-41 s on 2 workers vs 50-54 s on one 2-thread
+        process, session 56). One with sim.arch=cuda: the processes would share one GPU."""
+        if self.workers is not None:
+            return self.workers
+        if self.sim.arch != "cpu":
+            return 1
+        cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+        return max(1, cpus // (self.sim.num_threads or 1))
 
     def fingerprint(self) -> dict:
         """What determines the bytes of the episodes (not where they go or how many workers)."""
@@ -156,6 +169,7 @@ def simulate_all(cfg: ExportConfig, cache: Path) -> dict[str, float]:
     if len(todo) < cfg.episodes:
         print(f"resuming: {cfg.episodes - len(todo)} of {cfg.episodes} episodes already simulated in {cache}", file=sys.stderr)
     jobs = [(cfg, i, episode_file(cache, i)) for i in todo]
+    workers = None if cfg.executor == "ray" else min(cfg.resolved_workers, len(jobs))  # 0: all cached
     bar = tqdm(total=len(jobs), desc="simulating episodes", unit="ep")
 
     def done(seconds: dict[str, float] | None = None) -> None:
@@ -168,18 +182,18 @@ def simulate_all(cfg: ExportConfig, cache: Path) -> dict[str, float]:
 
         simulate_on_ray(cfg, jobs, done)
         spent = {"physics_s": None, "render_s": None}  # spent in Ray's workers, not measured here
-    elif cfg.workers == 1 or len(jobs) <= 1:
+    elif workers <= 1:
         for job in jobs:
             done(_simulate(job))
     else:
         # spawn: Taichi's runtime does not survive fork; each worker compiles once (offline cache).
         sim_cfg = dataclasses.replace(cfg.sim, num_threads=cfg.sim.num_threads or 1)
         jobs = [(dataclasses.replace(cfg, sim=sim_cfg), i, p) for _, i, p in jobs]
-        with mp.get_context("spawn").Pool(min(cfg.workers, len(jobs))) as pool:
+        with mp.get_context("spawn").Pool(workers) as pool:
             for seconds in pool.imap_unordered(_simulate, jobs):
                 done(seconds)
     bar.close()
-    return {"simulate_wall_s": time.perf_counter() - start, **spent}
+    return {"simulate_wall_s": time.perf_counter() - start, "workers": workers, **spent}
 
 
 # ---- writing ------------------------------------------------------------------------------------
@@ -360,6 +374,8 @@ def stage_line(stages: dict) -> str:
     """Where the time went: the simulation stage's wall time and, summed over its workers, their
     physics and rendering seconds; then the writing stage's encoding and the rest."""
     line = f"simulate {stages['simulate_wall_s']:.0f} s"
+    if stages.get("workers"):
+        line += f" on {stages['workers']} worker{'s' if stages['workers'] > 1 else ''}"
     if stages.get("physics_s") is not None:
         line += f" (summed over workers: physics {stages['physics_s']:.0f} s, render {stages['render_s']:.0f} s)"
     return line + f"; encode {stages['encode_s']:.0f} s; write {stages['write_s']:.0f} s"

@@ -19,8 +19,10 @@ REPO = Path(__file__).resolve().parent.parent
 
 
 def tiny_export(root: Path, **overrides) -> ExportConfig:
+    # In this process (the default would spawn one worker per CPU, seconds each to start under
+    # pytest-xdist); the default's own pool runs in test_export_reliability's console-script export.
     return ExportConfig(root=root, repo_id="local/tiny", episodes=3, val_episodes=1, grips=2,
-                        sim=SimConfig(n_particles=1000, grid_size=32), render=tiny_render(), **overrides)
+                        sim=SimConfig(n_particles=1000, grid_size=32), render=tiny_render(), **{"workers": 1, **overrides})
 
 
 @pytest.fixture(scope="module")
@@ -70,7 +72,7 @@ def test_export_reports_where_its_time_went(exported):
     assert st["physics_s"] + st["render_s"] <= st["simulate_wall_s"]
     assert st["simulate_wall_s"] + st["encode_s"] + st["write_s"] <= summary["wall_time_s"] + 0.1
     line = stage_line(st)
-    assert line.startswith(f"simulate {st['simulate_wall_s']:.0f} s (summed over workers: physics") and "encode" in line
+    assert line.startswith(f"simulate {st['simulate_wall_s']:.0f} s on 1 worker (summed over workers: physics") and "encode" in line
     assert "physics" not in stage_line({**st, "physics_s": None, "render_s": None})  # Ray: not measured
 
 
@@ -100,6 +102,16 @@ def test_readme_viz_commands_work_from_a_clone(exported, tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     rrd = Path(subst(view).split()[-1])
     assert rrd.is_file() and rrd.stat().st_size > 10_000
+
+
+def test_workers_default_to_one_per_cpu_at_the_simulators_threads():
+    cpus = len(os.sched_getaffinity(0))
+    assert ExportConfig().resolved_workers == cpus
+    assert ExportConfig(sim=SimConfig(num_threads=2)).resolved_workers == max(1, cpus // 2)
+    assert ExportConfig(sim=SimConfig(arch="cuda")).resolved_workers == 1  # one GPU, not one per CPU
+    assert ExportConfig(workers=3).resolved_workers == 3
+    with pytest.raises(ValueError, match=r"^--workers=0: expected >= 1 \(or leave it out: one per CPU\)$"):
+        ExportConfig(workers=0).validate()
 
 
 def test_two_workers_give_the_same_bytes_as_one(exported, tmp_path):

@@ -2,6 +2,7 @@
 partial or stale left behind, a clean terminal, and `--verify` finding broken files."""
 
 import errno
+import os
 import re
 import shutil
 import subprocess
@@ -138,6 +139,8 @@ def test_terminal_shows_one_bar_per_stage_and_a_summary(cli_export):
     rated = [ln for ln in lines if re.search(r"<\d\d:\d\d, +\d+\.\d+(ep/s|s/ep)\]$", ln)]  # ETA and rate
     assert {ln.split(":")[0] for ln in rated} == {"simulating episodes", "writing LeRobot datasets"}, lines
     assert "exported 2 episodes" in out.stdout and "grip-level dataset:" in out.stdout
+    workers = min(len(os.sched_getaffinity(0)), 2)  # the default: one per CPU, at most one per episode
+    assert re.search(rf"^  simulate \d+ s on {workers} workers?[ ;]", out.stdout, re.M), out.stdout
     others = [ln for ln in lines if not ln.startswith(("simulating episodes", "writing LeRobot datasets"))]
     assert len(others) <= 8, others  # the summary and nothing else
 

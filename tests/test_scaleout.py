@@ -30,7 +30,7 @@ TINY_FLAGS_EXPORT = ["--episodes=3", "--val_episodes=1", "--grips=1", "--sim.n_p
 
 def tiny(root: Path, **overrides) -> ExportConfig:
     return ExportConfig(root=root, **TINY, sim=SimConfig(n_particles=500, grid_size=32), render=tiny_render(),
-                        **overrides)
+                        **{"workers": 1, **overrides})
 
 
 def free_port() -> int:
