@@ -13,7 +13,7 @@ mkdir -p "$OUT"
 
 echo "== 1/3 deform-export: 20 episodes (16 train + 4 val) x 3 grips, 3k particles"
 $BIN/deform-export --root="$OUT/dataset" --repo_id=local/demo_grips --episodes=20 --val_episodes=4 \
-  --workers=2 --overwrite=true $SIM
+  --overwrite=true $SIM
 
 echo "== 2/3 deform-train: a small learned-embedding world model"
 rm -rf "$OUT/train"

@@ -18,7 +18,7 @@ if [ -f "$DATA/meta/info.json" ]; then
   echo "== reusing the dataset at $DATA"
 else
   echo "== deform-export: the paper's 60 episodes"
-  $BIN/deform-export --root="$DATA" --repo_id=local/plasticine_grips --workers=2
+  $BIN/deform-export --root="$DATA" --repo_id=local/plasticine_grips
 fi
 
 encoders="learned"
