@@ -45,8 +45,11 @@ class ExportShard(PipelineStep):
 
         args = [*self.export_args, f"--root={shard_root(self.root, rank)}", f"--shard={rank}/{world_size}"]
         cfg = draccus.parse(config_class=ExportConfig, args=args)
-        # A task uses the CPUs it was given: one simulation process with that many Taichi threads.
-        cfg.sim.num_threads = cfg.sim.num_threads or self.threads
+        # A task uses the CPUs it was given, not the machine's (deform-export's default would count
+        # every CPU of a shared node): by default one one-thread simulation process per CPU.
+        if cfg.workers is None:
+            cfg.workers = max(1, self.threads // (cfg.sim.num_threads or 1))
+        cfg.sim.num_threads = cfg.sim.num_threads or max(1, self.threads // cfg.workers)
         export(cfg, command=" ".join(["deform-export", *args]))
 
 
