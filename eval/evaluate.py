@@ -839,10 +839,20 @@ def run_suites(args: EvalConfig) -> dict:
     return by_suite
 
 
+def show_info_logs() -> None:
+    """deform-eval's, the simulator's and the policy's INFO lines on stderr. basicConfig alone did
+    nothing: LeRobot logs through the root logger while it is imported, which configures the root
+    at WARNING first (so `simulator settings from ...` never showed); only our loggers are raised,
+    not every library's."""
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    for name in (log.name, "deform_dataset", "policies"):
+        logging.getLogger(name).setLevel(logging.INFO)
+
+
 def run_cli(argv: list[str]) -> dict:
     """deform-eval with these arguments; returns the results (what results.json holds; with
     --goals.suite=both, {suite: results})."""
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    show_info_logs()
     args = parse_args(list(argv))
     if args.goals.suite == "both":
         by_suite = run_suites(args)

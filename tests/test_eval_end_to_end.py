@@ -345,6 +345,18 @@ def test_console_script_reports_missing_checkpoint(tmp_path):
     assert proc.returncode != 0 and "no checkpoint there" in proc.stderr
 
 
+def test_console_script_shows_its_own_info_lines_and_no_librarys():
+    """deform-eval's INFO lines (the simulator settings, the simulator's pinning) reach stderr in a
+    process where LeRobot's import has configured the root logger at WARNING; a library's stay out."""
+    code = ("import logging, eval.evaluate as e; e.show_info_logs(); "
+            "[logging.getLogger(n).info(n + ' says hello') for n in ('deform-eval', 'deform_dataset.sim', 'urllib3')]")
+    proc = subprocess.run([sys.executable, "-c", code], cwd=Path(__file__).resolve().parent.parent,
+                          env={**os.environ, "HF_HUB_OFFLINE": "1"}, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "deform-eval says hello" in proc.stderr and "deform_dataset.sim says hello" in proc.stderr, proc.stderr
+    assert "urllib3 says hello" not in proc.stderr
+
+
 def test_joint_plan_is_one_method_over_all_checkpoints(artefacts, tmp_path):
     base, goals, ckpt = artefacts
     other = make_tiny_checkpoint(tmp_path / "run_s1")
