@@ -191,10 +191,9 @@ def measure_pinning(threads: int, pin: bool, steps: int) -> dict:
     import taichi as ti
 
     from deform_dataset.config import SimConfig
-    from deform_dataset.sim import PINNED_THREADS, PlasticineSim, thread_runtimes, init_taichi
+    from deform_dataset.sim import PINNED_THREADS, PlasticineSim, thread_runtimes
 
     mode = "always" if pin else "never"
-    init_taichi("cpu", threads, mode)
     sim = PlasticineSim(SimConfig(num_threads=threads, pin_threads=mode))
     sim.grip([0.0, 0.0, 0.02, 0.3])
     ms, before, start = [], thread_runtimes(), time.perf_counter()

@@ -84,17 +84,16 @@ class ExportConfig:
             raise ValueError(f"--render.out_size={self.render.out_size}: expected a multiple of 14 (ViT patches)")
         check_executor(self.executor, self.ray)
 
-    @property
-    def resolved_workers(self) -> int:
-        """--workers, or by default as many as the CPUs this process may use hold at sim.num_threads
-        (1 unless set) each: one-thread processes keep a core busy each, where one Taichi process
-        does not (2 cores, 4 episodes: simulate 38-41 s on 2 workers vs 50-54 s on one 2-thread
-        process, session 56). One with sim.arch=cuda: the processes would share one GPU."""
+    def resolved_workers(self, cpus: int | None = None) -> int:
+        """--workers, or by default as many as `cpus` (the CPUs this process may use) hold at
+        sim.num_threads (1 unless set) each: one-thread processes keep a core busy each, where one
+        Taichi process does not (2 cores, 4 episodes: simulate 38-41 s on 2 workers vs 50-54 s on
+        one 2-thread process, session 56). One with sim.arch=cuda: the processes would share one GPU."""
         if self.workers is not None:
             return self.workers
         if self.sim.arch != "cpu":
             return 1
-        cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+        cpus = len(os.sched_getaffinity(0)) if cpus is None else cpus
         return max(1, cpus // (self.sim.num_threads or 1))
 
     def fingerprint(self) -> dict:
@@ -169,7 +168,7 @@ def simulate_all(cfg: ExportConfig, cache: Path) -> dict[str, float]:
     if len(todo) < cfg.episodes:
         print(f"resuming: {cfg.episodes - len(todo)} of {cfg.episodes} episodes already simulated in {cache}", file=sys.stderr)
     jobs = [(cfg, i, episode_file(cache, i)) for i in todo]
-    workers = None if cfg.executor == "ray" else min(cfg.resolved_workers, len(jobs))  # 0: all cached
+    workers = None if cfg.executor == "ray" else min(cfg.resolved_workers(), len(jobs))  # 0: all cached
     bar = tqdm(total=len(jobs), desc="simulating episodes", unit="ep")
 
     def done(seconds: dict[str, float] | None = None) -> None:

@@ -78,6 +78,7 @@ class GripAction:
                 )
 
 
+log = logging.getLogger(__name__)
 _TI_SETTINGS: tuple | None = None
 PINNED_THREADS: dict[int, int] = {}  # Taichi's CPU worker threads this process pinned: {thread id: CPU}
 
@@ -148,7 +149,7 @@ def pin_cpu_threads(num_threads: int, only_if_idle: bool = True, tries: int = 3)
     if not (2 <= num_threads == len(cpus)) or not os.path.exists(f"/proc/self/task/{me}/schedstat"):
         return {}
     if only_if_idle and (busy := others_cpu_use()) > 0.25:
-        logging.getLogger(__name__).info("left Taichi's %d CPU workers unpinned: other processes kept %.2f CPUs busy "
+        log.info("left Taichi's %d CPU workers unpinned: other processes kept %.2f CPUs busy "
                                          "(sim.pin_threads=auto; 'always' pins them anyway)", num_threads, busy)
         return {}
     out = ti.ndarray(ti.f32, max(64, 8 * num_threads) * CPU_CHUNK)  # enough chunks for every worker to take some
@@ -166,9 +167,9 @@ def pin_cpu_threads(num_threads: int, only_if_idle: bool = True, tries: int = 3)
         if len(workers) == num_threads and min(top) > 0.2 * max(top) and max(rest) < 0.1 * min(top):
             for tid, cpu in zip(workers, cpus):
                 os.sched_setaffinity(tid, {cpu})
-            logging.getLogger(__name__).info("pinned Taichi's CPU workers one per CPU: %s", dict(zip(workers, cpus)))
+            log.info("pinned Taichi's CPU workers one per CPU: %s", dict(zip(workers, cpus)))
             return dict(zip(workers, cpus))
-    logging.getLogger(__name__).warning("could not tell Taichi's %d CPU worker threads apart; left them unpinned",
+    log.warning("could not tell Taichi's %d CPU worker threads apart; left them unpinned",
                                         num_threads)
     return {}
 

@@ -844,7 +844,7 @@ def show_info_logs() -> None:
     nothing: LeRobot logs through the root logger while it is imported, which configures the root
     at WARNING first (so `simulator settings from ...` never showed); only our loggers are raised,
     not every library's."""
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(format="%(levelname)s %(name)s: %(message)s")  # root stays at WARNING either way
     for name in (log.name, "deform_dataset", "policies"):
         logging.getLogger(name).setLevel(logging.INFO)
 

@@ -47,8 +47,7 @@ class ExportShard(PipelineStep):
         cfg = draccus.parse(config_class=ExportConfig, args=args)
         # A task uses the CPUs it was given, not the machine's (deform-export's default would count
         # every CPU of a shared node): by default one one-thread simulation process per CPU.
-        if cfg.workers is None:
-            cfg.workers = max(1, self.threads // (cfg.sim.num_threads or 1))
+        cfg.workers = cfg.resolved_workers(cpus=self.threads)
         cfg.sim.num_threads = cfg.sim.num_threads or max(1, self.threads // cfg.workers)
         export(cfg, command=" ".join(["deform-export", *args]))
 

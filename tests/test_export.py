@@ -106,10 +106,10 @@ def test_readme_viz_commands_work_from_a_clone(exported, tmp_path):
 
 def test_workers_default_to_one_per_cpu_at_the_simulators_threads():
     cpus = len(os.sched_getaffinity(0))
-    assert ExportConfig().resolved_workers == cpus
-    assert ExportConfig(sim=SimConfig(num_threads=2)).resolved_workers == max(1, cpus // 2)
-    assert ExportConfig(sim=SimConfig(arch="cuda")).resolved_workers == 1  # one GPU, not one per CPU
-    assert ExportConfig(workers=3).resolved_workers == 3
+    assert ExportConfig().resolved_workers() == cpus
+    assert ExportConfig(sim=SimConfig(num_threads=2)).resolved_workers() == max(1, cpus // 2)
+    assert ExportConfig(sim=SimConfig(arch="cuda")).resolved_workers() == 1  # one GPU, not one per CPU
+    assert ExportConfig(workers=3).resolved_workers() == 3
     with pytest.raises(ValueError, match=r"^--workers=0: expected >= 1 \(or leave it out: one per CPU\)$"):
         ExportConfig(workers=0).validate()
 
