@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import typing
 from dataclasses import dataclass, field
 
@@ -80,6 +81,16 @@ class SimConfig:
     @property
     def dx(self) -> float:
         return 1.0 / self.grid_size
+
+    def processes_for(self, cpus: int | None = None) -> int:
+        """Simulation processes that keep `cpus` (default: the CPUs this process may use) busy at
+        num_threads (1 unless set) each: one-thread processes keep a core busy each, where one
+        Taichi process does not (2 cores, 4 episodes: simulate 38-41 s on 2 one-thread processes vs
+        50-54 s on one 2-thread process, session 57). One with arch=cuda: they would share one GPU."""
+        if self.arch != "cpu":
+            return 1
+        cpus = len(os.sched_getaffinity(0)) if cpus is None else cpus
+        return max(1, cpus // (self.num_threads or 1))
 
     @property
     def floor_height(self) -> float:

@@ -85,16 +85,8 @@ class ExportConfig:
         check_executor(self.executor, self.ray)
 
     def resolved_workers(self, cpus: int | None = None) -> int:
-        """--workers, or by default as many as `cpus` (the CPUs this process may use) hold at
-        sim.num_threads (1 unless set) each: one-thread processes keep a core busy each, where one
-        Taichi process does not (2 cores, 4 episodes: simulate 38-41 s on 2 workers vs 50-54 s on
-        one 2-thread process, session 56). One with sim.arch=cuda: the processes would share one GPU."""
-        if self.workers is not None:
-            return self.workers
-        if self.sim.arch != "cpu":
-            return 1
-        cpus = len(os.sched_getaffinity(0)) if cpus is None else cpus
-        return max(1, cpus // (self.sim.num_threads or 1))
+        """--workers, or by default one simulation process per CPU (SimConfig.processes_for)."""
+        return self.workers if self.workers is not None else self.sim.processes_for(cpus)
 
     def fingerprint(self) -> dict:
         """What determines the bytes of the episodes (not where they go or how many workers)."""
