@@ -41,7 +41,7 @@ import numpy as np
 from deform_dataset.distributed import RayArgs, check_executor
 from eval import report
 from eval.cards import update_model_card
-from eval.executors import make_executor
+from eval.executors import default_workers, make_executor
 from eval.goals import GOAL_DEFAULTS, SUITE_NAMES, GoalSet, action_array, goal_suite, make_goal_set, plain_dict
 from eval.metrics import SHAPE_METRICS
 from eval.oracle import OracleArgs, oracle_plan, oracle_prior, oracle_sim
@@ -167,6 +167,10 @@ class EvalConfig:
     rerun_max_points: int = 2000
     update_cards: bool = True
     executor: str = "local"  # "ray": open-loop rollouts and baselines as Ray tasks (same results; MPC stays here)
+    # "local": simulation processes for the goals, the open-loop rollouts and the baselines (None:
+    # one per CPU at sim.num_threads each, at most one per two goals; 1: all in this process's
+    # simulator). Any count gives the same results; MPC and the oracle stay in this process.
+    workers: int | None = None
     ray: RayArgs = field(default_factory=RayArgs)
 
 
@@ -198,6 +202,7 @@ class Resolved:
     run: RunSettings
     goal_set: GoalSet | None  # None: made into out_dir/goals by run()
     goals_spec: dict
+    workers: int = 1  # simulation processes of the local executor (1: the driver's simulator only)
 
 
 def checkpoint_step(ckpt: Path) -> tuple[int | None, int | None]:
@@ -454,6 +459,7 @@ def check_cards_writable(ckpts: list[Path]) -> None:
 def resolve(args: EvalConfig) -> Resolved:
     check_numeric_flags(args)
     check_executor(args.executor, args.ray)
+    _at_least("--workers", args.workers)
     out_dir = Path(args.output_dir)
     ckpts = [resolve_checkpoint(p) for p in split_policy_paths(args)]
     if not ckpts and not args.baselines:
@@ -492,7 +498,22 @@ def resolve(args: EvalConfig) -> Resolved:
             if getattr(goal_set, key) != spec[key]:
                 raise ValueError(f"--goals.path={args.goals.path} has {key}={getattr(goal_set, key)}, but the "
                                  f"{spec['suite']} suite at horizon {horizon} has {key}={spec[key]}")
-    return Resolved(out_dir, ckpts, policies, method_names(ckpts, policies, args.plan.label), settings, run, goal_set, spec)
+    return Resolved(out_dir, ckpts, policies, method_names(ckpts, policies, args.plan.label), settings, run, goal_set,
+                    spec, local_workers(args, settings.sim, len(goal_set) if goal_set else spec["num"]))
+
+
+def local_workers(args: EvalConfig, sim_cfg, n_goals: int) -> int:
+    """--workers (never more than the most rollouts run at once: the random baseline's goals x
+    draws), or eval.executors.default_workers."""
+    if args.executor != "local":
+        return 1
+    if args.workers is None:
+        workers = default_workers(sim_cfg, n_goals)
+    else:
+        workers = min(args.workers, n_goals * (args.random.draws if args.baselines else 1))
+    if workers > 1:
+        log.info("goals, open-loop rollouts and baselines simulated in %d worker processes (--workers)", workers)
+    return workers
 
 
 # ---- 2. methods: (goal set, executor, settings) -> one GoalRun per goal --------------------------
@@ -749,10 +770,7 @@ def update_cards(ckpts: list[Path], results: dict, goal_set: GoalSet, mpc: bool)
 
 # ---- main ----------------------------------------------------------------------------------------
 def run(args: EvalConfig) -> dict:
-    from tqdm import tqdm
-
     from deform_dataset.sim import PlasticineSim
-    from eval.rerun_log import RolloutRecorder
 
     t_start = time.perf_counter()
     r = resolve(args)
@@ -764,13 +782,26 @@ def run(args: EvalConfig) -> dict:
         (out_dir / name).unlink(missing_ok=True)
 
     sim = PlasticineSim(st.sim, st.grip, st.render)
-    executor, leave_ray = make_executor(args.executor, args.ray, sim, (st.sim, st.grip, st.render), st.render.out_size)
+    executor = make_executor(args.executor, args.ray, r.workers, sim, (st.sim, st.grip, st.render), st.render.out_size)
+    try:
+        return evaluate(args, r, executor, t_start)
+    finally:
+        executor.close()
+
+
+def evaluate(args: EvalConfig, r: Resolved, executor: GripExecutor, t_start: float) -> dict:
+    from tqdm import tqdm
+
+    from eval.rerun_log import RolloutRecorder
+
+    st, out_dir = r.settings, r.out_dir
     goal_set, goals_path = r.goal_set, Path(args.goals.path) if args.goals.path else None
     if goal_set is None:
         spec = r.goals_spec
         with tqdm(total=spec["num"], desc="making goals", unit="goal") as goal_bar:
-            goal_set = make_goal_set(sim, st.sim, st.grip, st.render, spec["num"], spec["min_grips"],
-                                     spec["max_grips"], spec["seed_base"], progress=lambda k: goal_bar.update(1))
+            goal_set = make_goal_set(executor.sim, st.sim, st.grip, st.render, spec["num"], spec["min_grips"],
+                                     spec["max_grips"], spec["seed_base"], progress=lambda k: goal_bar.update(1),
+                                     executor=executor)
         goals_path = goal_set.save(out_dir / "goals")
 
     if args.plan.joint:
@@ -791,7 +822,6 @@ def run(args: EvalConfig) -> dict:
     try:
         per_method, finals = run_suite(methods, goal_set, executor, r.run, recorder)
     finally:
-        leave_ray()
         bar.close()
         recorder.close()
     os.replace(recorder.path, out_dir / "rollouts.rrd")

@@ -1,20 +1,61 @@
-"""Where deform-eval's rollouts run: in the driver's simulator, or as Ray tasks (--executor=ray).
+"""Where deform-eval's rollouts run: in worker processes on this machine (--workers, one per CPU
+by default), in the driver's simulator (--workers=1), or as Ray tasks (--executor=ray).
 
 A rollout executes given grips from the start shape and records what they did; rollouts are
 independent of each other and know nothing about goals (scoring happens afterwards on the
-driver), so each one can be a Ray task on a worker that builds its own simulator once. Planning
-stays batched on the driver: only executing the plans (and the baselines' grips) moves. The
-simulator is bit-identical for any thread count, so results.json matches the local run.
+driver), so each one can run in a worker that builds its own simulator once. Planning stays
+batched on the driver: only executing the plans (and the baselines' grips, and making the goals)
+moves; MPC's single grips and the oracle stay in the driver's simulator. The simulator is
+bit-identical for any thread count, so results.json is the same wherever the rollouts ran.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import multiprocessing as mp
 
 from deform_dataset.distributed import allocated_cpus, fetch, ray_session, save_kernel_cache_once, use_threads
 from eval.rollout import GripExecutor, Rollout
 
-_EXECUTOR = None  # one simulator per Ray worker process
+_EXECUTOR = None  # one simulator per worker process (local pool or Ray)
+
+
+def _start_worker(settings: tuple, out_size: int) -> None:
+    global _EXECUTOR
+    from deform_dataset.sim import PlasticineSim
+
+    sim_cfg, grip_cfg, render_cfg = settings
+    _EXECUTOR = GripExecutor(PlasticineSim(sim_cfg, grip_cfg, render_cfg), out_size)
+
+
+def _call(fn_and_job: tuple):
+    fn, job = fn_and_job
+    return fn(_EXECUTOR, *job)
+
+
+class ProcessGripExecutor(GripExecutor):
+    """GripExecutor whose imap (rollouts, goals) runs in `workers` processes with a simulator of
+    their own at sim.num_threads (1 unless set) each, started at the first call with two or more
+    jobs: one-thread processes keep a core busy each, where the driver's one Taichi process does not."""
+
+    def __init__(self, sim, out_size: int, settings: tuple, workers: int):
+        super().__init__(sim, out_size)
+        sim_cfg = settings[0]
+        self.settings = (dataclasses.replace(sim_cfg, num_threads=sim_cfg.num_threads or 1), *settings[1:])
+        self.workers, self._pool = workers, None
+
+    def imap(self, fn, jobs: list[tuple]):
+        if len(jobs) < 2:
+            return super().imap(fn, jobs)
+        if self._pool is None:  # spawn: Taichi's runtime does not survive fork
+            self._pool = mp.get_context("spawn").Pool(self.workers, _start_worker, (self.settings, self.out_size))
+        return self._pool.imap(_call, [(fn, job) for job in jobs])
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.terminate()  # idle by now, or the run failed: nothing of theirs is needed
+            self._pool.join()
+            self._pool = None
 
 
 def _rollout_task(settings: tuple, out_size: int, actions, where: str) -> Rollout:
@@ -33,6 +74,18 @@ def _rollout_task(settings: tuple, out_size: int, actions, where: str) -> Rollou
     return rollout
 
 
+def _rollout_task(settings: tuple, out_size: int, actions, where: str) -> Rollout:
+    global _EXECUTOR
+    if _EXECUTOR is None:
+        threads = allocated_cpus()
+        use_threads(threads)
+        _start_worker((dataclasses.replace(settings[0], num_threads=threads), *settings[1:]), out_size)
+    rollout = _EXECUTOR.run(actions, where)
+    if save_kernel_cache_once():
+        _EXECUTOR = None
+    return rollout
+
+
 class RayGripExecutor(GripExecutor):
     """GripExecutor whose run_many submits every rollout as one Ray task (all at once) and returns
     them in job order; single grips (MPC) and start() still run in the driver's simulator."""
@@ -40,6 +93,7 @@ class RayGripExecutor(GripExecutor):
     def __init__(self, sim, out_size: int, settings: tuple, ray_args):
         super().__init__(sim, out_size)
         self.settings, self.ray_args = settings, ray_args
+        self.close = ray_session(ray_args)  # joins (or starts) Ray now; close() leaves it again
 
     def run_many(self, jobs: list[tuple]) -> list[Rollout]:
         import ray
@@ -50,8 +104,17 @@ class RayGripExecutor(GripExecutor):
         return [fetch(ref, f"rollout {where!r}", self.ray_args.max_retries) for ref, (_, where) in zip(refs, jobs, strict=True)]
 
 
-def make_executor(executor: str, ray_args, sim, settings: tuple, out_size: int) -> tuple[GripExecutor, callable]:
-    """The executor for --executor, and the function that leaves Ray again (a no-op locally)."""
-    if executor == "local":
-        return GripExecutor(sim, out_size), lambda: None
-    return RayGripExecutor(sim, out_size, settings, ray_args), ray_session(ray_args)
+def default_workers(sim_cfg, n_goals: int) -> int:
+    """One simulation process per CPU (SimConfig.processes_for), with at least two goals each:
+    starting them costs ~10 s on 2 cores, and with few goals their last round leaves CPUs idle
+    (deform-eval, 3 goals: 0.97x / 1.25x one process's time; 12 goals: 0.75x / 0.81x; session 58)."""
+    return min(sim_cfg.processes_for(), max(1, n_goals // 2))
+
+
+def make_executor(executor: str, ray_args, workers: int, sim, settings: tuple, out_size: int) -> GripExecutor:
+    """The executor for --executor and --workers; close() it when done."""
+    if executor == "ray":
+        return RayGripExecutor(sim, out_size, settings, ray_args)
+    if workers > 1:
+        return ProcessGripExecutor(sim, out_size, settings, workers)
+    return GripExecutor(sim, out_size)

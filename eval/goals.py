@@ -201,30 +201,38 @@ def config_diff(prefix: str, stored: dict, current: dict, ignored: set, path: st
 
 
 def make_goal_set(sim, sim_cfg, grip_cfg, render_cfg, num: int, min_grips: int, max_grips: int,
-                  seed_base: int = GOAL_SEED_BASE, progress=None) -> GoalSet:
-    """Simulate `num` goals: goal k = sample_grip(rng(seed_base + k)) applied n_k times to the cube."""
+                  seed_base: int = GOAL_SEED_BASE, progress=None, executor=None) -> GoalSet:
+    """Simulate `num` goals: goal k = sample_grip(rng(seed_base + k)) applied n_k times to the cube,
+    in `executor` (eval/executors.py: worker processes) or else in `sim`."""
     from deform_dataset.episodes import sample_grip
     from deform_dataset.render import downsample
+    from eval.rollout import GripExecutor
 
     if num < 1:
         raise ValueError(f"goals.num={num}: expected >= 1")
     if not 1 <= min_grips <= max_grips:
         raise ValueError(f"goals.min_grips={min_grips}, goals.max_grips={max_grips}: expected 1 <= min <= max")
-    goals = []
+    jobs = []
     for k in range(num):
-        seed = seed_base + k
-        rng = np.random.default_rng(seed)
+        rng = np.random.default_rng(seed_base + k)
         n = int(rng.integers(min_grips, max_grips + 1))
-        actions = [action_array(sample_grip(rng, grip_cfg)) for _ in range(n)]
-        sim.reset()
-        for j, a in enumerate(actions):
-            sim.grip(a, where=f"goal {k} (seed {seed}) grip {j + 1}")
-        img512 = sim.render()
-        goals.append(Goal(k, seed, downsample(img512, render_cfg.out_size), img512,
-                          sim.particles().astype(np.float32), np.stack(actions)))
+        jobs.append((np.stack([action_array(sample_grip(rng, grip_cfg)) for _ in range(n)]), f"goal {k} (seed {seed_base + k})"))
+    executor = executor or GripExecutor(sim, render_cfg.out_size)
+    goals = []
+    for k, ((actions, _), (img512, particles)) in enumerate(zip(jobs, executor.imap(goal_state, jobs))):
+        goals.append(Goal(k, seed_base + k, downsample(img512, render_cfg.out_size), img512, particles, actions))
         if progress is not None:
             progress(k)
     return GoalSet(goals, plain_dict(sim_cfg), plain_dict(grip_cfg), plain_dict(render_cfg), min_grips, max_grips, seed_base)
+
+
+def goal_state(executor, actions: np.ndarray, where: str) -> tuple[np.ndarray, np.ndarray]:
+    """The cube after `actions` from the start: its full-size render and its particles (float32)."""
+    sim = executor.sim
+    sim.reset()
+    for j, a in enumerate(actions):
+        sim.grip(a, where=f"{where} grip {j + 1}")
+    return sim.render(), sim.particles().astype(np.float32)
 
 
 def action_array(action) -> np.ndarray:

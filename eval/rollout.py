@@ -74,9 +74,17 @@ class GripExecutor:
             self.grip(ro, a, where=f"{where}, grip {j + 1}")
         return ro
 
+    def imap(self, fn, jobs: list[tuple]):
+        """fn(executor, *job) for each job, in order, as they finish; `fn` a module-level function
+        or a method of this class (eval/executors.py runs them in other processes)."""
+        return (fn(self, *job) for job in jobs)
+
     def run_many(self, jobs: list[tuple]) -> list[Rollout]:
-        """[(actions, where)] -> their rollouts, in order (eval/executors.py runs them as Ray tasks)."""
-        return [self.run(actions, where) for actions, where in jobs]
+        """[(actions, where)] -> their rollouts, in order."""
+        return list(self.imap(GripExecutor.run, jobs))
+
+    def close(self) -> None:
+        """Let go of what the executor started (worker processes, a Ray session): nothing here."""
 
 
 def clip_to_workspace(action, grip_cfg) -> np.ndarray:

@@ -272,6 +272,7 @@ def test_checkpoint_without_its_simulator_is_refused(tmp_path, artefacts):
     ("--plan.iterations=0 --plan.prior=false", r"--plan.iterations=0 with --plan.prior=False .*needs the prior"),
     ("--plan.horizon=0", r"--plan.horizon=0: expected >= 1"),
     ("--random.draws=0", r"--random.draws=0: expected >= 1"),
+    ("--workers=0", r"--workers=0: expected >= 1"),
     ("--plan.pick=last", r"--plan.pick='last': expected one of \('best', 'mean'\)"),
     ("--plan.label=a/b", r"--plan.label='a/b': expected letters, digits"),
     ("--plan.bf16=fast", r"--plan.bf16='fast': expected one of \('auto', 'true', 'false'\)"),
