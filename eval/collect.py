@@ -32,7 +32,9 @@ import numpy as np
 from deform_dataset.append import append_episodes, format_ranges, interaction, parse_ranges  # noqa: F401 (eval.collect's API)
 from deform_dataset.export import SIM_META, ExportConfig, episode_file, write_datasets
 from eval.evaluate import PlanArgs, check_plan_args
+from eval.executors import ProcessGripExecutor, default_workers
 from eval.goals import COLLECT_SEED_BASE, GOAL_SEED_BASE, GoalSet, make_goal_set
+from eval.rollout import GripExecutor
 from eval.settings import config_from_dict
 
 
@@ -68,6 +70,9 @@ class CollectConfig:
     # plans collected are the ones an evaluation with the same flags executes; None: the checkpoint's.
     plan: PlanArgs = field(default_factory=PlanArgs)
     overwrite: bool = False
+    # simulation processes for the goals and the executed plans (None: one per CPU with at least two
+    # goals each, as deform-eval's --workers; 1: this process's simulator). The same episodes for any count.
+    workers: int | None = None
 
     def validate(self) -> None:
         for name, value in (("--output_root", self.output_root), ("--policy.path", self.policy.path),
@@ -83,15 +88,16 @@ class CollectConfig:
         if self.plan.joint or self.plan.label or self.plan.seed:
             raise ValueError("--plan.joint / --plan.label / --plan.seed: deform-collect plans with one checkpoint "
                              "and its planner seed is --plan_seed")
+        if self.workers is not None and self.workers < 1:
+            raise ValueError(f"--workers={self.workers}: expected >= 1 (or leave it out: one per CPU)")
         if not 1 <= self.goals.min_grips <= self.goals.max_grips:
             raise ValueError(f"--goals.min_grips={self.goals.min_grips}, --goals.max_grips={self.goals.max_grips}: "
                              f"expected 1 <= min <= max")
 
 
 def collect(cfg: CollectConfig) -> dict:
-    from deform_dataset.episodes import simulate_episode
     from deform_dataset.sim import PlasticineSim
-    from eval.evaluate import apply_plan_args, planner_settings, resolve_checkpoint
+    from eval.evaluate import apply_plan_args, resolve_checkpoint
     from policies.deform_wm.modeling_deform_wm import DeformWMPolicy
 
     cfg.validate()
@@ -111,18 +117,38 @@ def collect(cfg: CollectConfig) -> dict:
     if staging.exists():
         shutil.rmtree(staging)
     (staging / "episodes").mkdir(parents=True)
-    sim = PlasticineSim(export_cfg.sim, export_cfg.grip, export_cfg.render)
     g = cfg.goals
-    if g.path:
-        goal_set = GoalSet.load(g.path)
-        goal_set.check_compatible(export_cfg.sim, export_cfg.grip, export_cfg.render, g.path)
-        if min(x.seed for x in goal_set.goals) < COLLECT_SEED_BASE or max(x.seed for x in goal_set.goals) >= GOAL_SEED_BASE:
-            raise ValueError(f"--goals.path={g.path}: seeds {[x.seed for x in goal_set.goals]} are outside the collection "
-                             f"range [{COLLECT_SEED_BASE}, {GOAL_SEED_BASE}): evaluation goals must never train the model")
+    goal_set = load_collection_goals(g.path, export_cfg) if g.path else None
+    if goal_set is not None:
         g.num = len(goal_set)
-    else:
-        goal_set = make_goal_set(sim, export_cfg.sim, export_cfg.grip, export_cfg.render, g.num, g.min_grips,
-                                 g.max_grips, g.seed_base)
+    sim = PlasticineSim(export_cfg.sim, export_cfg.grip, export_cfg.render)
+    workers = cfg.workers or default_workers(export_cfg.sim, g.num)
+    settings = (export_cfg.sim, export_cfg.grip, export_cfg.render)
+    executor = ProcessGripExecutor(sim, export_cfg.render.out_size, settings, workers) if workers > 1 else \
+        GripExecutor(sim, export_cfg.render.out_size)
+    try:
+        if goal_set is None:
+            goal_set = make_goal_set(sim, export_cfg.sim, export_cfg.grip, export_cfg.render, g.num, g.min_grips,
+                                     g.max_grips, g.seed_base, executor=executor)
+        return plan_and_execute(cfg, policy, ckpt, horizon, export_cfg, goal_set, executor, src, out, staging)
+    finally:
+        executor.close()
+
+
+def load_collection_goals(path: str, export_cfg) -> GoalSet:
+    goal_set = GoalSet.load(path)
+    goal_set.check_compatible(export_cfg.sim, export_cfg.grip, export_cfg.render, path)
+    if min(x.seed for x in goal_set.goals) < COLLECT_SEED_BASE or max(x.seed for x in goal_set.goals) >= GOAL_SEED_BASE:
+        raise ValueError(f"--goals.path={path}: seeds {[x.seed for x in goal_set.goals]} are outside the collection "
+                         f"range [{COLLECT_SEED_BASE}, {GOAL_SEED_BASE}): evaluation goals must never train the model")
+    return goal_set
+
+
+def plan_and_execute(cfg, policy, ckpt, horizon, export_cfg, goal_set, executor, src, out, staging) -> dict:
+    """One CEM call for every goal, then each plan executed and recorded as an episode, appended to the source."""
+    from eval.evaluate import planner_settings
+
+    sim = executor.sim
     sim.reset()
     from deform_dataset.render import downsample
 
@@ -136,13 +162,13 @@ def collect(cfg: CollectConfig) -> dict:
     print(f"deform-collect: planned in {info['plan_time_s']:.0f} s", file=sys.stderr, flush=True)
     from tqdm import tqdm
 
-    for k, goal in enumerate(tqdm(goal_set.goals, desc="executing plans", unit="ep")):
-        ep = simulate_episode(sim, goal.seed, horizon, export_cfg.render, actions=actions[k].astype(np.float64),
-                              where=f"collected episode {k} (goal seed {goal.seed})")
-        np.savez(episode_file(staging / "episodes", k), **ep.arrays())
+    jobs = [(goal.seed, actions[k].astype(np.float64), export_cfg.render, f"collected episode {k} (goal seed {goal.seed})",
+             episode_file(staging / "episodes", k)) for k, goal in enumerate(goal_set.goals)]
+    for _ in tqdm(executor.imap(collected_episode, jobs), total=len(jobs), desc="executing plans", unit="ep"):
+        pass
 
     part = ExportConfig(**{**{f: getattr(export_cfg, f) for f in ("sim", "grip", "render", "episode", "vcodec")},
-                           "root": staging / "collected", "repo_id": f"local/{out.name}_collected", "episodes": g.num,
+                           "root": staging / "collected", "repo_id": f"local/{out.name}_collected", "episodes": len(goal_set),
                            "val_episodes": 0, "grips": horizon, "frames": False})
     write_datasets(part, staging / "episodes", staging / "collected", None)
     provenance = {"checkpoint": str(ckpt), "goal_seeds": [x.seed for x in goal_set.goals],
@@ -151,6 +177,14 @@ def collect(cfg: CollectConfig) -> dict:
     summary = append_episodes(src, staging / "collected", out, provenance, cfg.dataset.repo_id)
     shutil.rmtree(staging)
     return summary
+
+
+def collected_episode(executor, seed: int, actions: np.ndarray, render_cfg, where: str, path: Path) -> None:
+    """Execute one plan as an exported episode is simulated, into `path` (in a worker process or here)."""
+    from deform_dataset.episodes import simulate_episode
+
+    ep = simulate_episode(executor.sim, seed, len(actions), render_cfg, actions=actions, where=where)
+    np.savez(path, **ep.arrays())
 
 
 def main() -> None:

@@ -290,6 +290,15 @@ def test_collect_appends_executed_plans_as_lerobot_episodes_training_reads(tiny_
     batch = torch.utils.data.default_collate([ds[i] for i in range(12, 15)])  # collected frames train
     loss, _ = policy.forward(batch)
     assert torch.isfinite(loss)
+    # in 2 simulation processes (goals and executed plans): the same episodes, bit for bit
+    other = tmp_path / "r1w2"
+    collect(CollectConfig(**{**args, "output_root": str(other)}, plan=PlanArgs(iterations=1, keep_elites=1, grad_steps=1),
+                          workers=2))
+    for k in (4, 5):
+        with np.load(out / "particles" / f"episode_00000{k}.npz") as a, np.load(other / "particles" / f"episode_00000{k}.npz") as b:
+            assert sorted(a.files) == sorted(b.files) and all(np.array_equal(a[f], b[f]) for f in a.files)
+    np.testing.assert_array_equal(np.stack(LeRobotDataset("local/r1w2", root=other).hf_dataset["action"]),
+                                  np.stack(ds.hf_dataset["action"]))
 
 
 def test_goal_suites_grip_counts_and_disjoint_seeds():
