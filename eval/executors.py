@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import dataclasses
 import multiprocessing as mp
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 
 from deform_dataset.distributed import allocated_cpus, fetch, ray_session, save_kernel_cache_once, use_threads
 from eval.rollout import GripExecutor, Rollout
@@ -48,30 +50,21 @@ class ProcessGripExecutor(GripExecutor):
         if len(jobs) < 2:
             return super().imap(fn, jobs)
         if self._pool is None:  # spawn: Taichi's runtime does not survive fork
-            self._pool = mp.get_context("spawn").Pool(self.workers, _start_worker, (self.settings, self.out_size))
-        return self._pool.imap(_call, [(fn, job) for job in jobs])
+            self._pool = ProcessPoolExecutor(self.workers, mp_context=mp.get_context("spawn"), initializer=_start_worker,
+                                             initargs=(self.settings, self.out_size))
+        return self._in_order(self._pool.map(_call, [(fn, job) for job in jobs]))
+
+    def _in_order(self, results):
+        try:
+            yield from results
+        except BrokenProcessPool as e:  # a killed worker (e.g. out of memory) breaks the pool, never hangs it
+            raise RuntimeError(f"a simulation worker process died ({e}); rerun with fewer --workers, or --workers=1 "
+                               "to simulate in this process") from e
 
     def close(self) -> None:
         if self._pool is not None:
-            self._pool.terminate()  # idle by now, or the run failed: nothing of theirs is needed
-            self._pool.join()
+            self._pool.shutdown(wait=True, cancel_futures=True)  # a failed run: what still runs ends with its rollout
             self._pool = None
-
-
-def _rollout_task(settings: tuple, out_size: int, actions, where: str) -> Rollout:
-    global _EXECUTOR
-    from deform_dataset.sim import PlasticineSim
-
-    sim_cfg, grip_cfg, render_cfg = settings
-    if _EXECUTOR is None:
-        threads = allocated_cpus()
-        use_threads(threads)
-        sim = PlasticineSim(dataclasses.replace(sim_cfg, num_threads=threads), grip_cfg, render_cfg)
-        _EXECUTOR = GripExecutor(sim, out_size)
-    rollout = _EXECUTOR.run(actions, where)
-    if save_kernel_cache_once():
-        _EXECUTOR = None
-    return rollout
 
 
 def _rollout_task(settings: tuple, out_size: int, actions, where: str) -> Rollout:

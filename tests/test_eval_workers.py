@@ -3,6 +3,7 @@ simulator, a failing rollout's error in the driver, and no process left behind."
 
 import json
 import multiprocessing as mp
+import os
 
 import numpy as np
 import pytest
@@ -44,6 +45,22 @@ def test_a_failing_rollout_raises_in_the_driver_and_the_workers_end():
         with pytest.raises(ValueError, match=r"^grip action \[nan, 0\.0, 0\.0, 0\.0\] is not finite$"):
             executor.run_many([([], "noop"), ([[np.nan, 0.0, 0.0, 0.0]], "nan grip")])
         assert len(set(mp.active_children()) - before) == 2
+    finally:
+        executor.close()
+    assert set(mp.active_children()) == before
+
+
+def _die(executor) -> None:
+    os._exit(3)  # as the kernel's OOM killer would end a worker
+
+
+def test_a_worker_that_dies_is_an_error_not_a_hang():
+    before = set(mp.active_children())
+    executor = ProcessGripExecutor(None, 224, (SimConfig(**TINY_SIM), GripConfig(), RenderConfig()), workers=2)
+    try:
+        with pytest.raises(RuntimeError, match=r"^a simulation worker process died \(.*\); rerun with fewer --workers, "
+                                               r"or --workers=1 to simulate in this process$"):
+            list(executor.imap(_die, [(), ()]))
     finally:
         executor.close()
     assert set(mp.active_children()) == before
