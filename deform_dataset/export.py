@@ -18,6 +18,8 @@ import os
 import shutil
 import sys
 import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -180,9 +182,15 @@ def simulate_all(cfg: ExportConfig, cache: Path) -> dict[str, float]:
         # spawn: Taichi's runtime does not survive fork; each worker compiles once (offline cache).
         sim_cfg = dataclasses.replace(cfg.sim, num_threads=cfg.sim.num_threads or 1)
         jobs = [(dataclasses.replace(cfg, sim=sim_cfg), i, p) for _, i, p in jobs]
-        with mp.get_context("spawn").Pool(workers) as pool:
-            for seconds in pool.imap_unordered(_simulate, jobs):
-                done(seconds)
+        pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"))
+        try:
+            for future in as_completed([pool.submit(_simulate, job) for job in jobs]):
+                done(future.result())
+        except BrokenProcessPool as e:  # a killed worker (e.g. out of memory): an error, never a hang
+            raise RuntimeError(f"a simulation worker process died ({e}); the episodes simulated so far stay in {cache}: "
+                               "rerun the same command to go on, with fewer --workers if memory ran out") from e
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)  # on an error, the episodes under way still finish
     bar.close()
     return {"simulate_wall_s": time.perf_counter() - start, "workers": workers, **spent}
 

@@ -1,6 +1,7 @@
 """deform-export under bad input and faults: refused before any work, one-line errors, nothing
 partial or stale left behind, a clean terminal, and `--verify` finding broken files."""
 
+import dataclasses
 import errno
 import os
 import re
@@ -83,6 +84,34 @@ def test_interrupt_message(capsys):
     with pytest.raises(SystemExit):
         run_main("deform-export", lambda argv: (_ for _ in ()).throw(KeyboardInterrupt()), [])
     assert "deform-export: interrupted; re-run the same command to resume" in capsys.readouterr().err
+
+
+def test_a_worker_that_dies_is_an_error_and_keeps_the_finished_episodes(tmp_path):
+    import multiprocessing as mp
+    import signal
+    import threading
+    import time
+
+    before = set(mp.active_children())
+
+    def kill_one_worker() -> None:  # as the kernel's OOM killer would, while it simulates
+        for _ in range(600):
+            workers = set(mp.active_children()) - before
+            if len(workers) == 2:
+                time.sleep(1.0)
+                os.kill(next(iter(workers)).pid, signal.SIGKILL)
+                return
+            time.sleep(0.05)
+
+    killer = threading.Thread(target=kill_one_worker)
+    killer.start()
+    cfg = dataclasses.replace(one_episode(tmp_path / "ds", workers=2), episodes=4)
+    with pytest.raises(RuntimeError, match=r"^a simulation worker process died \(.*\); the episodes simulated so far "
+                                           r"stay in .*staging.*: rerun the same command to go on"):
+        export(cfg)
+    killer.join()
+    assert set(mp.active_children()) == before
+    assert not cfg.root.exists() and cfg.staging.exists()  # no dataset that looks complete; the cache stays
 
 
 def test_overwrite_without_frames_removes_the_stale_frames_dataset(tmp_path):
