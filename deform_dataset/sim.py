@@ -150,7 +150,7 @@ def pin_cpu_threads(num_threads: int, only_if_idle: bool = True, tries: int = 3)
         return {}
     if only_if_idle and (busy := others_cpu_use()) > 0.25:
         log.info("left Taichi's %d CPU workers unpinned: other processes kept %.2f CPUs busy "
-                                         "(sim.pin_threads=auto; 'always' pins them anyway)", num_threads, busy)
+                 "(sim.pin_threads=auto; 'always' pins them anyway)", num_threads, busy)
         return {}
     out = ti.ndarray(ti.f32, max(64, 8 * num_threads) * CPU_CHUNK)  # enough chunks for every worker to take some
     spin_kernel(out, 50)  # compiles outside the measured launch
@@ -169,8 +169,7 @@ def pin_cpu_threads(num_threads: int, only_if_idle: bool = True, tries: int = 3)
                 os.sched_setaffinity(tid, {cpu})
             log.info("pinned Taichi's CPU workers one per CPU: %s", dict(zip(workers, cpus)))
             return dict(zip(workers, cpus))
-    log.warning("could not tell Taichi's %d CPU worker threads apart; left them unpinned",
-                                        num_threads)
+    log.warning("could not tell Taichi's %d CPU worker threads apart; left them unpinned", num_threads)
     return {}
 
 

@@ -32,9 +32,8 @@ import numpy as np
 from deform_dataset.append import append_episodes, format_ranges, interaction, parse_ranges  # noqa: F401 (eval.collect's API)
 from deform_dataset.export import SIM_META, ExportConfig, episode_file, write_datasets
 from eval.evaluate import PlanArgs, check_plan_args
-from eval.executors import ProcessGripExecutor, default_workers
+from eval.executors import default_workers, make_executor
 from eval.goals import COLLECT_SEED_BASE, GOAL_SEED_BASE, GoalSet, make_goal_set
-from eval.rollout import GripExecutor
 from eval.settings import config_from_dict
 
 
@@ -123,9 +122,8 @@ def collect(cfg: CollectConfig) -> dict:
         g.num = len(goal_set)
     sim = PlasticineSim(export_cfg.sim, export_cfg.grip, export_cfg.render)
     workers = cfg.workers or default_workers(export_cfg.sim, g.num)
-    settings = (export_cfg.sim, export_cfg.grip, export_cfg.render)
-    executor = ProcessGripExecutor(sim, export_cfg.render.out_size, settings, workers) if workers > 1 else \
-        GripExecutor(sim, export_cfg.render.out_size)
+    executor = make_executor("local", None, workers, sim, (export_cfg.sim, export_cfg.grip, export_cfg.render),
+                             export_cfg.render.out_size)
     try:
         if goal_set is None:
             goal_set = make_goal_set(sim, export_cfg.sim, export_cfg.grip, export_cfg.render, g.num, g.min_grips,
