@@ -3,10 +3,12 @@
 On these shared VMs one run of benchmarks/sim.py moves by +-20 % from the next, more than most
 kernel changes gain. This loads deform_dataset/sim.py of a git revision next to the working
 tree's, grips both the same way (default configuration, 1 thread unless --threads), then times
-them in alternation: the stress kernel (10 calls) and one env step per round. Each round gives a
-paired ratio new / old, so drifts of the machine cancel; it prints min and median of each and the
-median and range of the paired ratios. The old revision runs with today's config.py and
-render.py, so it must not need fields they have lost.
+them in alternation: the stress kernel (10 calls), one env step and one rendered frame (the old
+revision's render.py and today's, both drawing the working tree's particles, whose images must be
+identical) per round. Each round gives a paired ratio new / old, so drifts of the machine cancel;
+it prints min and median of each and the median and range of the paired ratios. The old
+revision's sim.py runs with today's config.py and render.py, so it must not need fields they
+have lost.
 
     .venv/bin/python benchmarks/sim_ab.py --old 1b29a7b [--rounds 15] [--threads 1]
 """
@@ -19,6 +21,8 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+
+import numpy as np
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -37,9 +41,13 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=15)
     ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args()
-    show = subprocess.run(["git", "show", f"{args.old}:deform_dataset/sim.py"], cwd=REPO, capture_output=True, text=True)
-    if show.returncode:
-        sys.exit(f"sim_ab: git show {args.old}:deform_dataset/sim.py failed: {show.stderr.strip()}")
+    sources = {}
+    for name in ("sim", "render"):
+        show = subprocess.run(["git", "show", f"{args.old}:deform_dataset/{name}.py"], cwd=REPO,
+                              capture_output=True, text=True)
+        if show.returncode:
+            sys.exit(f"sim_ab: git show {args.old}:deform_dataset/{name}.py failed: {show.stderr.strip()}")
+        sources[name] = show.stdout
 
     import taichi as ti
 
@@ -49,15 +57,23 @@ def main() -> None:
     init_taichi("cpu", args.threads)
     cfg = SimConfig(num_threads=args.threads)
     with tempfile.TemporaryDirectory() as tmp:
-        old_path = Path(tmp) / "sim_old.py"
-        old_path.write_text(show.stdout)
-        versions = {args.old: load_sim_module("sim_old", old_path),
+        for name, text in sources.items():
+            (Path(tmp) / f"{name}_old.py").write_text(text)
+        versions = {args.old: load_sim_module("sim_old", Path(tmp) / "sim_old.py"),
                     "working tree": load_sim_module("sim_new", REPO / "deform_dataset" / "sim.py")}
+        renders = {args.old: load_sim_module("render_old", Path(tmp) / "render_old.py"),
+                   "working tree": load_sim_module("render_new", REPO / "deform_dataset" / "render.py")}
         sims = {k: m.PlasticineSim(cfg) for k, m in versions.items()}
         for k, sim in sims.items():  # deformed, partly yielding material: the SVD's realistic case
             sim.grip(versions[k].GripAction(0.0, 0.0, 0.02, 0.3))
             sim.env_step()
-        times = {k: {"stress kernel": [], "env step": []} for k in sims}
+        drawn = sims["working tree"]
+        feet = drawn.finger_pos.to_numpy()[0].astype(np.float64) - drawn.offset
+        renderers = {k: m.TopDownRenderer(drawn.renderer.cfg, cfg.cube_size, cfg.n_particles, drawn.finger_radius)
+                     for k, m in renders.items()}
+        images = {k: r.render(drawn.x, 0, drawn.offset, feet[:, :2]) for k, r in renderers.items()}
+        same_images = np.array_equal(*images.values())
+        times = {k: {"stress kernel": [], "env step": [], "render frame": []} for k in sims}
         for _ in range(args.rounds):
             for k, sim in sims.items():
                 ti.sync()
@@ -70,7 +86,11 @@ def main() -> None:
                 sim.env_step()
                 ti.sync()
                 times[k]["env step"].append((time.perf_counter() - t) * 1e3)
+                t = time.perf_counter()
+                renderers[k].render(drawn.x, 0, drawn.offset, feet[:, :2])
+                times[k]["render frame"].append((time.perf_counter() - t) * 1e3)
     print(f"{cfg.n_particles:,} particles, {cfg.grid_size}^3 grid, {args.threads} thread(s), {args.rounds} rounds")
+    print(f"rendered frames identical: {same_images} ({drawn.renderer.cfg.image_size}^2 pixels)")
     print(f"{'version':<16}{'what':<16}{'min ms':>10}{'median ms':>12}")
     for k, t in times.items():
         for what, v in t.items():

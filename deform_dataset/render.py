@@ -5,7 +5,7 @@ sphere cap (atomic max) is exact for what the camera sees and ~35x cheaper than 
 Image rows run along -y (the top of the image is +y), columns along +x.
 """
 
-
+import math
 
 import cv2
 import numpy as np
@@ -17,7 +17,10 @@ PLASTICINE_RGB = (0.96, 0.78, 0.18)
 FLOOR_RGB = (0.55, 0.56, 0.58)
 FINGER_RGB = (0.22, 0.24, 0.30)
 LIGHT = (-0.35, 0.45, 0.82)  # unit vector, from the upper left
-
+# splat()'s tiles, in pixels per side: which particles are among the highest, and the lowest surface
+# so far (8 and 4 splatted the fewest caps in the least time of 4-8 and 2-4 on a 10k cube)
+TOP_TILE, LOW_TILE = 8, 4
+ 
 
 def camera_geometry(cfg: RenderConfig) -> dict:
     """The images' camera as meta/deform_sim.json states it for consumers (the policy): the view
@@ -43,10 +46,14 @@ class TopDownRenderer:
         self.pixel = cfg.view_size / s  # metres per pixel
         spacing = (cube_size**3 / n_particles) ** (1 / 3)
         self.splat_radius = 0.8 * spacing  # overlapping caps: a closed surface at any particle count
+        self.spacing = spacing
+        self.r_px = math.ceil(self.splat_radius / self.pixel)
         self.cube_size, self.finger_radius = cube_size, finger_radius
         self.height = ti.field(ti.f32, (s, s))
         self.smooth = ti.field(ti.f32, (s, s))
         self.rgb = ti.Vector.field(3, ti.u8, (s, s))
+        self.tile_top = ti.field(ti.f32, (-(-s // TOP_TILE),) * 2)  # the highest particle centred in each tile
+        self.tile_low = ti.field(ti.f32, (-(-s // LOW_TILE),) * 2)
 
     def render(self, x, scene: int, offset: np.ndarray, fingers_xy: np.ndarray) -> np.ndarray:
         """x: the particle field (scenes, N) (simulation frame), scene: which one to draw,
@@ -59,23 +66,70 @@ class TopDownRenderer:
 
     @ti.kernel
     def splat(self, x: ti.template(), scene: ti.i32, ox: ti.f32, oy: ti.f32, oz: ti.f32):
-        s, half = self.cfg.image_size, self.cfg.view_size / 2
-        r = self.splat_radius
-        r_px = ti.cast(ti.ceil(r / self.pixel), ti.i32)
+        """The height map of every particle's cap, splatting only those the camera can see: first
+        each tile's top particles (within a particle spacing of its highest), then the others whose
+        cap does not lie wholly below the surface splatted so far. A skipped cap never reaches
+        above that surface, so the map is bit-identical to splatting every particle (a test
+        splats them all). Of a 10k cube, gripped 1-4 times, 65-76 % of the particles are skipped."""
+        s, T, TOP = self.cfg.image_size, ti.static(LOW_TILE), ti.static(TOP_TILE)
         for I in ti.grouped(self.height):
             self.height[I] = 0.0
+        for I in ti.grouped(self.tile_top):
+            self.tile_top[I] = -1e9
         for p in range(x.shape[1]):
-            wx, wy, wz = x[scene, p][0] - ox, x[scene, p][1] - oy, x[scene, p][2] - oz
-            col_c = ti.cast((wx + half) / self.pixel, ti.i32)
-            row_c = ti.cast((half - wy) / self.pixel, ti.i32)
-            for di, dj in ti.ndrange((-r_px, r_px + 1), (-r_px, r_px + 1)):
-                row, col = row_c + di, col_c + dj
-                if 0 <= row < s and 0 <= col < s:
-                    px = (col + 0.5) * self.pixel - half - wx
-                    py = half - (row + 0.5) * self.pixel - wy
-                    d2 = px * px + py * py
-                    if d2 < r * r:
-                        ti.atomic_max(self.height[row, col], wz + ti.sqrt(r * r - d2))
+            wz, row, col = self.centre_pixel(x, scene, p, ox, oy, oz)
+            if 0 <= row < s and 0 <= col < s:
+                ti.atomic_max(self.tile_top[row // TOP, col // TOP], wz)
+        for p in range(x.shape[1]):
+            if self.on_top(x, scene, p, ox, oy, oz):
+                self.cap(x, scene, p, ox, oy, oz)
+        for I in ti.grouped(self.tile_low):  # the lowest height of each tile, splatted so far
+            low = 1e9
+            for a, b in ti.ndrange(T, T):
+                low = ti.min(low, self.height[ti.min(I[0] * T + a, s - 1), ti.min(I[1] * T + b, s - 1)])
+            self.tile_low[I] = low
+        for p in range(x.shape[1]):
+            if not self.on_top(x, scene, p, ox, oy, oz):
+                wz, row, col = self.centre_pixel(x, scene, p, ox, oy, oz)
+                r_px, low = self.r_px, 1e9
+                for ti_, tj in ti.ndrange((ti.max(row - r_px, 0) // T, ti.min(row + r_px, s - 1) // T + 1),
+                                          (ti.max(col - r_px, 0) // T, ti.min(col + r_px, s - 1) // T + 1)):
+                    low = ti.min(low, self.tile_low[ti_, tj])
+                if wz + 1.001 * self.splat_radius >= low:  # 1.001: the cap's sqrt(r * r) may round above r
+                    self.cap(x, scene, p, ox, oy, oz)
+
+    @ti.func
+    def centre_pixel(self, x: ti.template(), scene, p, ox, oy, oz):
+        """A particle's height above the floor and the pixel under it (row, column)."""
+        half = self.cfg.view_size / 2
+        wx, wy, wz = x[scene, p][0] - ox, x[scene, p][1] - oy, x[scene, p][2] - oz
+        return wz, ti.cast((half - wy) / self.pixel, ti.i32), ti.cast((wx + half) / self.pixel, ti.i32)
+
+    @ti.func
+    def on_top(self, x: ti.template(), scene, p, ox, oy, oz) -> bool:
+        """Among its tile's highest (within a particle spacing), or centred outside the image."""
+        s, TOP = self.cfg.image_size, ti.static(TOP_TILE)
+        wz, row, col = self.centre_pixel(x, scene, p, ox, oy, oz)
+        top = True
+        if 0 <= row < s and 0 <= col < s:
+            top = wz >= self.tile_top[row // TOP, col // TOP] - self.spacing
+        return top
+
+    @ti.func
+    def cap(self, x: ti.template(), scene, p, ox, oy, oz):
+        """A sphere cap of the splat radius: each pixel it covers keeps the highest cap."""
+        s, half, r = self.cfg.image_size, self.cfg.view_size / 2, self.splat_radius
+        wx, wy, wz = x[scene, p][0] - ox, x[scene, p][1] - oy, x[scene, p][2] - oz
+        col_c = ti.cast((wx + half) / self.pixel, ti.i32)
+        row_c = ti.cast((half - wy) / self.pixel, ti.i32)
+        for di, dj in ti.ndrange((-self.r_px, self.r_px + 1), (-self.r_px, self.r_px + 1)):
+            row, col = row_c + di, col_c + dj
+            if 0 <= row < s and 0 <= col < s:
+                px = (col + 0.5) * self.pixel - half - wx
+                py = half - (row + 0.5) * self.pixel - wy
+                d2 = px * px + py * py
+                if d2 < r * r:
+                    ti.atomic_max(self.height[row, col], wz + ti.sqrt(r * r - d2))
 
     @ti.kernel
     def blur(self):

@@ -342,6 +342,46 @@ def test_render_shows_plasticine_fingers_and_floor(sim):
     sim.park_fingers()
 
 
+def test_culled_splat_is_the_height_map_of_every_particle(sim):
+    """splat() skips caps that lie below the surface splatted so far: the height map must be
+    bit-identical to splatting every particle, on deformed material and across the image's edge."""
+    import taichi as ti
+
+    r = sim.renderer
+    s, half, rad, pixel = r.cfg.image_size, r.cfg.view_size / 2, r.splat_radius, r.pixel
+
+    @ti.kernel
+    def splat_all(x: ti.template(), height: ti.template(), ox: ti.f32, oy: ti.f32, oz: ti.f32):
+        r_px = ti.cast(ti.ceil(rad / pixel), ti.i32)
+        for I in ti.grouped(height):
+            height[I] = 0.0
+        for p in range(x.shape[1]):
+            wx, wy, wz = x[0, p][0] - ox, x[0, p][1] - oy, x[0, p][2] - oz
+            col_c, row_c = ti.cast((wx + half) / pixel, ti.i32), ti.cast((half - wy) / pixel, ti.i32)
+            for di, dj in ti.ndrange((-r_px, r_px + 1), (-r_px, r_px + 1)):
+                row, col = row_c + di, col_c + dj
+                if 0 <= row < s and 0 <= col < s:
+                    px, py = (col + 0.5) * pixel - half - wx, half - (row + 0.5) * pixel - wy
+                    if px * px + py * py < rad * rad:
+                        ti.atomic_max(height[row, col], wz + ti.sqrt(rad * rad - px * px - py * py))
+
+    def both():
+        r.splat(sim.x, 0, *sim.offset)
+        culled = r.height.to_numpy()
+        splat_all(sim.x, r.height, *sim.offset)
+        return culled, r.height.to_numpy()
+
+    sim.reset()
+    sim.grip(GripAction(0.02, -0.01, 0.03, 0.7))
+    culled, full = both()
+    assert (full > 0).mean() > 0.1 and np.array_equal(culled, full)
+    moved = sim.particles() + (0.2, 0.1, 0.0)  # the cube across the image's right edge: half of it outside
+    sim.set_particles(moved)
+    culled, full = both()
+    assert full[:, -1].max() > 0 and np.array_equal(culled, full)
+    sim.reset()
+
+
 def test_cell_centres_world_match_the_rendered_image(sim):
     """The policy's gripper-frame features place patches with cell_centres_world, from the camera
     block the export writes: a finger seen at a cell of the image must be where that says it is."""
