@@ -22,6 +22,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 from tqdm import tqdm
@@ -154,8 +155,9 @@ def _simulate(args: tuple[ExportConfig, int, Path]) -> dict[str, float]:
     return {"physics_s": physics_s, "render_s": clock["render_s"]}
 
 
-def simulate_all(cfg: ExportConfig, cache: Path) -> dict[str, float]:
-    """Simulate the episodes the cache lacks. Returns the stage's wall time and, summed over the
+def simulate_all(cfg: ExportConfig, cache: Path, on_episode: Callable[[], None] = lambda: None) -> dict[str, float]:
+    """Simulate the episodes the cache lacks, calling on_episode (in this process) as each lands in
+    the cache from a worker process or Ray. Returns the stage's wall time and, summed over the
     episodes simulated here (not over Ray's), the seconds of physics and of rendering."""
     start, spent = time.perf_counter(), {"physics_s": 0.0, "render_s": 0.0}
     todo = [i for i in range(cfg.episodes) if not episode_file(cache, i).exists()]
@@ -169,6 +171,8 @@ def simulate_all(cfg: ExportConfig, cache: Path) -> dict[str, float]:
         for k, v in (seconds or {}).items():
             spent[k] += v
         bar.update()
+        if workers != 1:  # in this process's own simulator there is nothing to overlap with
+            on_episode()
 
     if cfg.executor == "ray" and jobs:
         from deform_dataset.distributed import simulate_on_ray
@@ -206,62 +210,94 @@ def check_no_dropped_frames(ds, root: Path, episode: int) -> None:
                            "is installed. Run the same command again (simulated episodes are kept)")
 
 
-def write_datasets(cfg: ExportConfig, cache: Path, grip_root: Path, frames_root: Path | None) -> dict:
-    from lerobot.configs.video import RGBEncoderConfig
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+class DatasetWriter:
+    """The grip-level dataset of the cached episodes (and the control-rate one, unless frames_root
+    is None), written in episode order as episodes land in the cache (write_ready), so that
+    LeRobot's video encoding of the first episodes overlaps the simulation of the later ones;
+    finish() writes the rest and completes both datasets."""
 
-    # Imported here, not at the top: episodes imports Taichi, whose runtime thread once aborted
-    # `deform-export --verify` (files only) at exit.
-    from deform_dataset.episodes import ACTION_NAMES, STATE_NAMES, Episode
+    def __init__(self, cfg: ExportConfig, cache: Path, grip_root: Path, frames_root: Path | None):
+        from lerobot.configs.video import RGBEncoderConfig
+        from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    encoder = RGBEncoderConfig(vcodec=cfg.vcodec)
-    # LeRobot's streaming encoder drops a frame when its queue (30 by default) stays full for 0.1 s,
-    # as on a loaded machine; room for a whole episode makes add_frame never wait that long.
-    queue = cfg.frames_per_episode + 1  # + LeRobot's end-of-episode sentinel
-    grip_ds = LeRobotDataset.create(cfg.repo_id, fps=cfg.episode.grip_fps, features=features(cfg, ACTION_NAMES),
-                                    root=grip_root, robot_type="two_finger_gripper", rgb_encoder=encoder,
-                                    streaming_encoding=True, encoder_queue_maxsize=queue)
-    frames_ds = None
-    if frames_root is not None:
-        frames_ds = LeRobotDataset.create(cfg.repo_id + "_frames", fps=cfg.episode.fps,
-                                          features=features(cfg, STATE_NAMES), root=frames_root,
-                                          robot_type="two_finger_gripper", rgb_encoder=encoder,
-                                          streaming_encoding=True, encoder_queue_maxsize=queue)
-    (grip_root / "particles").mkdir()
-    n_frames, start, encode_s = 0, time.perf_counter(), 0.0
-    for i in tqdm(range(cfg.episodes), desc="writing LeRobot datasets", unit="ep"):
-        with np.load(episode_file(cache, i)) as a:
+        # Imported here, not at the top: episodes imports Taichi, whose runtime thread once aborted
+        # `deform-export --verify` (files only) at exit.
+        from deform_dataset.episodes import ACTION_NAMES, STATE_NAMES
+
+        self.cfg, self.cache, self.grip_root, self.frames_root = cfg, cache, grip_root, frames_root
+        encoder = RGBEncoderConfig(vcodec=cfg.vcodec)
+        # LeRobot's streaming encoder drops a frame when its queue (30 by default) stays full for 0.1 s,
+        # as on a loaded machine; room for a whole episode makes add_frame never wait that long.
+        queue = cfg.frames_per_episode + 1  # + LeRobot's end-of-episode sentinel
+        self.grip_ds = LeRobotDataset.create(cfg.repo_id, fps=cfg.episode.grip_fps, features=features(cfg, ACTION_NAMES),
+                                             root=grip_root, robot_type="two_finger_gripper", rgb_encoder=encoder,
+                                             streaming_encoding=True, encoder_queue_maxsize=queue)
+        self.frames_ds = None
+        if frames_root is not None:
+            self.frames_ds = LeRobotDataset.create(cfg.repo_id + "_frames", fps=cfg.episode.fps,
+                                                   features=features(cfg, STATE_NAMES), root=frames_root,
+                                                   robot_type="two_finger_gripper", rgb_encoder=encoder,
+                                                   streaming_encoding=True, encoder_queue_maxsize=queue)
+        (grip_root / "particles").mkdir()
+        self.written, self.n_frames, self.encode_s, self.start = 0, 0, 0.0, time.perf_counter()
+        self.bar = tqdm(total=cfg.episodes, desc="writing LeRobot datasets", unit="ep")
+
+    def write_ready(self) -> None:
+        """Write the next episodes, as far as the cache holds them without a gap."""
+        while self.written < self.cfg.episodes and episode_file(self.cache, self.written).exists():
+            self.write(self.written)
+            self.written += 1
+            self.bar.update()
+
+    def write(self, i: int) -> None:
+        from deform_dataset.episodes import Episode
+
+        with np.load(episode_file(self.cache, i)) as a:
             ep = Episode.from_arrays(a)
         # LeRobot encodes the video in its own threads while frames are added; save_episode waits
         # for them, so this is the encoding (plus the episode's parquet rows, small beside it).
         t = time.perf_counter()
         for img, state, action in zip(ep.grip_images, ep.grip_states, ep.grip_level_actions):
-            grip_ds.add_frame({IMAGE_KEY: img, "observation.state": state, "action": action, "task": TASK})
-        grip_ds.save_episode()
-        check_no_dropped_frames(grip_ds, grip_root, i)
-        if frames_ds is not None:
+            self.grip_ds.add_frame({IMAGE_KEY: img, "observation.state": state, "action": action, "task": TASK})
+        self.grip_ds.save_episode()
+        check_no_dropped_frames(self.grip_ds, self.grip_root, i)
+        if self.frames_ds is not None:
             for img, state, action in zip(ep.frame_images, ep.frame_states, ep.frame_actions):
-                frames_ds.add_frame({IMAGE_KEY: img, "observation.state": state, "action": action, "task": TASK})
-            frames_ds.save_episode()
-            check_no_dropped_frames(frames_ds, frames_root, i)
-            n_frames += len(ep.frame_images)
-        encode_s += time.perf_counter() - t
-        np.savez(episode_file(grip_root / "particles", i), positions=ep.particles, actions=ep.grip_actions)
-    for ds, root in ((grip_ds, grip_root), (frames_ds, frames_root)):
-        if ds is None:
-            continue
-        ds.finalize()
-        info_path = root / "meta" / "info.json"
-        info = json.loads(info_path.read_text())
-        info["splits"] = splits(cfg)
-        info_path.write_text(json.dumps(info, indent=4))
-    from deform_dataset.render import camera_geometry
+                self.frames_ds.add_frame({IMAGE_KEY: img, "observation.state": state, "action": action, "task": TASK})
+            self.frames_ds.save_episode()
+            check_no_dropped_frames(self.frames_ds, self.frames_root, i)
+            self.n_frames += len(ep.frame_images)
+        self.encode_s += time.perf_counter() - t
+        np.savez(episode_file(self.grip_root / "particles", i), positions=ep.particles, actions=ep.grip_actions)
 
-    sim_meta = {"export": cfg.fingerprint(), "camera": camera_geometry(cfg.render), "episodes": cfg.episodes, "splits": splits(cfg),
-                "dt": cfg.sim.resolved_dt, "dt_limit": cfg.sim.dt_limit}
-    (grip_root / SIM_META).write_text(json.dumps(sim_meta, indent=2))
-    return {"grip_frames": cfg.episodes * (cfg.grips + 1), "control_frames": n_frames,
-            "encode_s": encode_s, "write_s": time.perf_counter() - start - encode_s}
+    def finish(self) -> dict:
+        """Write the remaining episodes (all must be in the cache) and complete both datasets."""
+        self.write_ready()
+        self.bar.close()
+        if self.written < self.cfg.episodes:
+            raise RuntimeError(f"{self.cache}: episode {self.written} of {self.cfg.episodes} is missing; "
+                               "re-run the same command to simulate it")
+        cfg = self.cfg
+        for ds, root in ((self.grip_ds, self.grip_root), (self.frames_ds, self.frames_root)):
+            if ds is None:
+                continue
+            ds.finalize()
+            info_path = root / "meta" / "info.json"
+            info = json.loads(info_path.read_text())
+            info["splits"] = splits(cfg)
+            info_path.write_text(json.dumps(info, indent=4))
+        from deform_dataset.render import camera_geometry
+
+        sim_meta = {"export": cfg.fingerprint(), "camera": camera_geometry(cfg.render), "episodes": cfg.episodes,
+                    "splits": splits(cfg), "dt": cfg.sim.resolved_dt, "dt_limit": cfg.sim.dt_limit}
+        (self.grip_root / SIM_META).write_text(json.dumps(sim_meta, indent=2))
+        return {"grip_frames": cfg.episodes * (cfg.grips + 1), "control_frames": self.n_frames,
+                "encode_s": self.encode_s, "write_s": time.perf_counter() - self.start - self.encode_s}
+
+
+def write_datasets(cfg: ExportConfig, cache: Path, grip_root: Path, frames_root: Path | None) -> dict:
+    """Both datasets of episodes already in the cache (deform-collect, deform-augment)."""
+    return DatasetWriter(cfg, cache, grip_root, frames_root).finish()
 
 
 def write_card(cfg: ExportConfig, root: Path, counts: dict, command: str) -> None:
@@ -336,12 +372,16 @@ def export(cfg: ExportConfig, command: str = "deform-export") -> dict:
         # Library chatter (SVT-AV1, FFmpeg, Taichi, HF datasets) goes to a log kept with the staging
         # folder on failure; the terminal shows one progress bar per stage.
         with chatter_to(staging / "export.log"):
-            simulated = simulate_all(cfg, cache)
             for stale in (grip_out, frames_out):  # a previous write that did not finish: redo it
                 if stale.exists():
                     shutil.rmtree(stale)
-            counts = write_datasets(cfg, cache, grip_out, frames_out if cfg.frames else None)
+            writer = DatasetWriter(cfg, cache, grip_out, frames_out if cfg.frames else None)
+            simulated = simulate_all(cfg, cache, on_episode=writer.write_ready)
+            encoded_meanwhile, simulated_at = writer.encode_s, time.perf_counter()
+            counts = writer.finish()
             write_card(cfg, grip_out, counts, command)
+            encode_after = counts["encode_s"] - encoded_meanwhile
+            counts["write_s"] = time.perf_counter() - simulated_at - encode_after
     except BaseException as e:
         for partial in (grip_out, frames_out):  # half-written datasets: redone on the next run anyway
             shutil.rmtree(partial, ignore_errors=True)
@@ -365,19 +405,24 @@ def export(cfg: ExportConfig, command: str = "deform-export") -> dict:
     summary = {"root": str(cfg.root), "frames_root": str(cfg.frames_root) if cfg.frames else None,
                "episodes": cfg.episodes, "grip_frames": counts["grip_frames"], "control_frames": counts["control_frames"],
                "wall_time_s": round(time.time() - start, 1),
-               "stages_s": {**simulated, "encode_s": counts["encode_s"], "write_s": counts["write_s"]}}
+               "stages_s": {**simulated, "encode_s": counts["encode_s"], "encode_in_simulate_s": encoded_meanwhile,
+                            "write_s": counts["write_s"]}}
     return summary
 
 
 def stage_line(stages: dict) -> str:
     """Where the time went: the simulation stage's wall time and, summed over its workers, their
-    physics and rendering seconds; then the writing stage's encoding and the rest."""
+    physics and rendering seconds; the video encoding (part of it while the workers simulated)
+    and the rest of the writing after them."""
     line = f"simulate {stages['simulate_wall_s']:.0f} s"
     if stages.get("workers"):
         line += f" on {stages['workers']} worker{'s' if stages['workers'] > 1 else ''}"
     if stages.get("physics_s") is not None:
         line += f" (summed over workers: physics {stages['physics_s']:.0f} s, render {stages['render_s']:.0f} s)"
-    return line + f"; encode {stages['encode_s']:.0f} s; write {stages['write_s']:.0f} s"
+    line += f"; encode {stages['encode_s']:.0f} s"
+    if stages.get("encode_in_simulate_s"):
+        line += f" ({stages['encode_in_simulate_s']:.0f} s of it within the simulation stage)"
+    return line + f"; write {stages['write_s']:.0f} s"
 
 
 def main() -> None:

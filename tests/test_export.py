@@ -117,7 +117,10 @@ def test_workers_default_to_one_per_cpu_at_the_simulators_threads():
 def test_two_workers_give_the_same_bytes_as_one(exported, tmp_path):
     cfg, _ = exported
     other = tiny_export(tmp_path / "par", workers=2, frames=False)
-    export(other)
+    st, wall = (lambda summary: (summary["stages_s"], summary["wall_time_s"]))(export(other))
+    # Episodes are written as they land in the cache: that encoding is part of the simulation stage.
+    assert 0 <= st["encode_in_simulate_s"] <= st["encode_s"]
+    assert st["simulate_wall_s"] + st["encode_s"] - st["encode_in_simulate_s"] + st["write_s"] <= wall + 0.1
     for i in range(3):
         a = np.load(cfg.root / "particles" / f"episode_{i:06d}.npz")
         b = np.load(other.root / "particles" / f"episode_{i:06d}.npz")
