@@ -9,6 +9,7 @@ so re-running the same command after an interruption resumes instead of starting
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import errno
 import json
@@ -270,6 +271,16 @@ class DatasetWriter:
         self.encode_s += time.perf_counter() - t
         np.savez(episode_file(self.grip_root / "particles", i), positions=ep.particles, actions=ep.grip_actions)
 
+    def abandon(self) -> None:
+        """After a failure: stop the encoders and close the files now, before the folders are
+        removed (LeRobot's finalizers would otherwise write their metadata into them at exit)."""
+        self.bar.close()
+        for ds in (self.grip_ds, self.frames_ds):
+            if ds is not None:
+                with contextlib.suppress(Exception):
+                    ds.writer.cancel_pending_videos()
+                    ds.finalize()
+
     def finish(self) -> dict:
         """Write the remaining episodes (all must be in the cache) and complete both datasets."""
         self.write_ready()
@@ -367,7 +378,7 @@ def export(cfg: ExportConfig, command: str = "deform-export") -> dict:
         staging.mkdir(parents=True)
     fingerprint_path.write_text(fingerprint)
     cache.mkdir(exist_ok=True)
-    grip_out, frames_out = staging / "grip", staging / "frames"
+    grip_out, frames_out, writer = staging / "grip", staging / "frames", None
     try:
         # Library chatter (SVT-AV1, FFmpeg, Taichi, HF datasets) goes to a log kept with the staging
         # folder on failure; the terminal shows one progress bar per stage.
@@ -383,6 +394,8 @@ def export(cfg: ExportConfig, command: str = "deform-export") -> dict:
             encode_after = counts["encode_s"] - encoded_meanwhile
             counts["write_s"] = time.perf_counter() - simulated_at - encode_after
     except BaseException as e:
+        if writer is not None:
+            writer.abandon()
         for partial in (grip_out, frames_out):  # half-written datasets: redone on the next run anyway
             shutil.rmtree(partial, ignore_errors=True)
         # pyarrow and the video encoder report a full disk in their own words, without errno.

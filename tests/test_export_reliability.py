@@ -3,6 +3,7 @@ partial or stale left behind, a clean terminal, and `--verify` finding broken fi
 
 import dataclasses
 import errno
+import gc
 import os
 import re
 import shutil
@@ -112,6 +113,28 @@ def test_a_worker_that_dies_is_an_error_and_keeps_the_finished_episodes(tmp_path
     killer.join()
     assert set(mp.active_children()) == before
     assert not cfg.root.exists() and cfg.staging.exists()  # no dataset that looks complete; the cache stays
+
+
+def test_a_failed_write_leaves_no_dataset_folder_behind(tmp_path, monkeypatch):
+    """The datasets are open while episodes are written (during the simulation with workers): after
+    a failure LeRobot's finalizers must not write their metadata again into the removed folders."""
+    import deform_dataset.export as ex
+
+    real_check = ex.check_no_dropped_frames
+
+    def drop_in_episode_1(ds, root, episode):
+        if episode == 1:
+            raise RuntimeError(f"{root}: episode 1: dropped frames (injected)")
+        real_check(ds, root, episode)
+
+    monkeypatch.setattr(ex, "check_no_dropped_frames", drop_in_episode_1)
+    cfg = dataclasses.replace(one_episode(tmp_path / "ds"), episodes=2)
+    with pytest.raises(RuntimeError, match="episode 1: dropped frames") as failure:
+        export(cfg)
+    failure = None  # its traceback held the open datasets, with episode 0 written
+    gc.collect()
+    assert not cfg.root.exists() and len(list((cfg.staging / "episodes").glob("*.npz"))) == 2
+    assert not (cfg.staging / "grip").exists() and not (cfg.staging / "frames").exists()
 
 
 def test_overwrite_without_frames_removes_the_stale_frames_dataset(tmp_path):
