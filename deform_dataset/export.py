@@ -211,7 +211,7 @@ def check_no_dropped_frames(ds, root: Path, episode: int) -> None:
                            "is installed. Run the same command again (simulated episodes are kept)")
 
 
-class DatasetWriter:
+class EpisodeWriter:
     """The grip-level dataset of the cached episodes (and the control-rate one, unless frames_root
     is None), written in episode order as episodes land in the cache (write_ready), so that
     LeRobot's video encoding of the first episodes overlaps the simulation of the later ones;
@@ -308,7 +308,7 @@ class DatasetWriter:
 
 def write_datasets(cfg: ExportConfig, cache: Path, grip_root: Path, frames_root: Path | None) -> dict:
     """Both datasets of episodes already in the cache (deform-collect, deform-augment)."""
-    return DatasetWriter(cfg, cache, grip_root, frames_root).finish()
+    return EpisodeWriter(cfg, cache, grip_root, frames_root).finish()
 
 
 def write_card(cfg: ExportConfig, root: Path, counts: dict, command: str) -> None:
@@ -386,7 +386,7 @@ def export(cfg: ExportConfig, command: str = "deform-export") -> dict:
             for stale in (grip_out, frames_out):  # a previous write that did not finish: redo it
                 if stale.exists():
                     shutil.rmtree(stale)
-            writer = DatasetWriter(cfg, cache, grip_out, frames_out if cfg.frames else None)
+            writer = EpisodeWriter(cfg, cache, grip_out, frames_out if cfg.frames else None)
             simulated = simulate_all(cfg, cache, on_episode=writer.write_ready)
             encoded_meanwhile, simulated_at = writer.encode_s, time.perf_counter()
             counts = writer.finish()
