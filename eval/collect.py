@@ -122,15 +122,12 @@ def collect(cfg: CollectConfig) -> dict:
         g.num = len(goal_set)
     sim = PlasticineSim(export_cfg.sim, export_cfg.grip, export_cfg.render)
     workers = cfg.workers or default_workers(export_cfg.sim, g.num)
-    executor = make_executor("local", None, workers, sim, (export_cfg.sim, export_cfg.grip, export_cfg.render),
-                             export_cfg.render.out_size)
-    try:
+    with make_executor("local", None, workers, sim, (export_cfg.sim, export_cfg.grip, export_cfg.render),
+                       export_cfg.render.out_size) as executor:
         if goal_set is None:
             goal_set = make_goal_set(sim, export_cfg.sim, export_cfg.grip, export_cfg.render, g.num, g.min_grips,
                                      g.max_grips, g.seed_base, executor=executor)
         return plan_and_execute(cfg, policy, ckpt, horizon, export_cfg, goal_set, executor, src, out, staging)
-    finally:
-        executor.close()
 
 
 def load_collection_goals(path: str, export_cfg) -> GoalSet:

@@ -782,11 +782,9 @@ def run(args: EvalConfig) -> dict:
         (out_dir / name).unlink(missing_ok=True)
 
     sim = PlasticineSim(st.sim, st.grip, st.render)
-    executor = make_executor(args.executor, args.ray, r.workers, sim, (st.sim, st.grip, st.render), st.render.out_size)
-    try:
+    with make_executor(args.executor, args.ray, r.workers, sim, (st.sim, st.grip, st.render),
+                       st.render.out_size) as executor:
         return evaluate(args, r, executor, t_start)
-    finally:
-        executor.close()
 
 
 def evaluate(args: EvalConfig, r: Resolved, executor: GripExecutor, t_start: float) -> dict:

@@ -11,8 +11,11 @@ bit-identical for any thread count, so results.json is the same wherever the rol
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import multiprocessing as mp
+import signal
+import threading
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 
@@ -35,6 +38,21 @@ def _call(fn_and_job: tuple):
     return fn(_EXECUTOR, *job)
 
 
+@contextlib.contextmanager
+def sigint_ignored_by_children():
+    """Processes started inside inherit an ignored SIGINT (Python keeps an inherited SIG_IGN), so a
+    Ctrl-C, which the terminal sends to every process of the group, interrupts the driver alone:
+    it then ends the workers (close), where each would print its own KeyboardInterrupt traceback."""
+    if threading.current_thread() is not threading.main_thread():  # only the main thread may set handlers
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
 class ProcessGripExecutor(GripExecutor):
     """GripExecutor whose imap (rollouts, goals) runs in `workers` processes with a simulator of
     their own at sim.num_threads (1 unless set) each, started at the first call with two or more
@@ -52,7 +70,9 @@ class ProcessGripExecutor(GripExecutor):
         if self._pool is None:  # spawn: Taichi's runtime does not survive fork
             self._pool = ProcessPoolExecutor(self.workers, mp_context=mp.get_context("spawn"), initializer=_start_worker,
                                              initargs=(self.settings, self.out_size))
-        return self._in_order(self._pool.map(_call, [(fn, job) for job in jobs]))
+        with sigint_ignored_by_children():  # map() submits every job, which starts the processes
+            results = self._pool.map(_call, [(fn, job) for job in jobs])
+        return self._in_order(results)
 
     def _in_order(self, results):
         try:
@@ -61,10 +81,14 @@ class ProcessGripExecutor(GripExecutor):
             raise RuntimeError(f"a simulation worker process died ({e}); rerun with fewer --workers, or --workers=1 "
                                "to simulate in this process") from e
 
-    def close(self) -> None:
-        if self._pool is not None:
-            self._pool.shutdown(wait=True, cancel_futures=True)  # a failed run: what still runs ends with its rollout
-            self._pool = None
+    def close(self, failed: bool = False) -> None:
+        if self._pool is None:
+            return
+        if failed:  # the workers ignore Ctrl-C: end them rather than wait for their rollouts
+            for process in list((self._pool._processes or {}).values()):  # Python 3.14's terminate_workers()
+                process.terminate()
+        self._pool.shutdown(wait=True, cancel_futures=True)
+        self._pool = None
 
 
 def _rollout_task(settings: tuple, out_size: int, actions, where: str) -> Rollout:
@@ -86,7 +110,10 @@ class RayGripExecutor(GripExecutor):
     def __init__(self, sim, out_size: int, settings: tuple, ray_args):
         super().__init__(sim, out_size)
         self.settings, self.ray_args = settings, ray_args
-        self.close = ray_session(ray_args)  # joins (or starts) Ray now; close() leaves it again
+        self._leave_ray = ray_session(ray_args)  # joins (or starts) Ray now; close() leaves it again
+
+    def close(self, failed: bool = False) -> None:
+        self._leave_ray()
 
     def run_many(self, jobs: list[tuple]) -> list[Rollout]:
         import ray

@@ -83,8 +83,15 @@ class GripExecutor:
         """[(actions, where)] -> their rollouts, in order."""
         return list(self.imap(GripExecutor.run, jobs))
 
-    def close(self) -> None:
-        """Let go of what the executor started (worker processes, a Ray session): nothing here."""
+    def close(self, failed: bool = False) -> None:
+        """Let go of what the executor started (worker processes, a Ray session): nothing here.
+        failed: the run stopped on an error or Ctrl-C, so work under way is not waited for."""
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        self.close(failed=exc_type is not None)
 
 
 def clip_to_workspace(action, grip_cfg) -> np.ndarray:

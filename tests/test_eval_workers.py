@@ -4,6 +4,8 @@ simulator, a failing rollout's error in the driver, and no process left behind."
 import json
 import multiprocessing as mp
 import os
+import signal
+import time
 
 import numpy as np
 import pytest
@@ -63,6 +65,32 @@ def test_a_worker_that_dies_is_an_error_not_a_hang():
             list(executor.imap(_die, [(), ()]))
     finally:
         executor.close()
+    assert set(mp.active_children()) == before
+
+
+def _ignores_ctrl_c(executor) -> bool:
+    return signal.getsignal(signal.SIGINT) == signal.SIG_IGN
+
+
+def _sleep(executor, seconds: float) -> float:
+    time.sleep(seconds)  # a long rollout
+    return seconds
+
+
+def test_ctrl_c_interrupts_the_driver_alone_which_ends_the_workers_at_once():
+    """The terminal sends Ctrl-C to every process: the workers ignore it (no traceback of theirs),
+    the driver keeps its KeyboardInterrupt, and leaving the executor on it ends the workers' work."""
+    before, driver_handler = set(mp.active_children()), signal.getsignal(signal.SIGINT)
+    executor = ProcessGripExecutor(None, 224, (SimConfig(**TINY_SIM), GripConfig(), RenderConfig()), workers=2)
+    with pytest.raises(KeyboardInterrupt):
+        with executor:
+            assert list(executor.imap(_ignores_ctrl_c, [(), ()])) == [True, True]
+            assert signal.getsignal(signal.SIGINT) is driver_handler
+            executor.imap(_sleep, [(120.0,), (120.0,), (120.0,)])
+            time.sleep(1.0)  # both workers inside a 120 s job
+            start = time.perf_counter()
+            raise KeyboardInterrupt
+    assert time.perf_counter() - start < 60  # not a wait for the jobs under way
     assert set(mp.active_children()) == before
 
 
