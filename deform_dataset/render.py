@@ -18,9 +18,9 @@ FLOOR_RGB = (0.55, 0.56, 0.58)
 FINGER_RGB = (0.22, 0.24, 0.30)
 LIGHT = (-0.35, 0.45, 0.82)  # unit vector, from the upper left
 # splat()'s tiles, in pixels per side: which particles are among the highest, and the lowest surface
-# so far (8 and 4 splatted the fewest caps in the least time of 4-8 and 2-4 on a 10k cube)
+# so far (8 and 4: the fastest of the pairs tried, 4-16 and 2-4, on a gripped 10k cube)
 TOP_TILE, LOW_TILE = 8, 4
- 
+
 
 def camera_geometry(cfg: RenderConfig) -> dict:
     """The images' camera as meta/deform_sim.json states it for consumers (the policy): the view
