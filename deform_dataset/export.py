@@ -308,7 +308,12 @@ class EpisodeWriter:
 
 def write_datasets(cfg: ExportConfig, cache: Path, grip_root: Path, frames_root: Path | None) -> dict:
     """Both datasets of episodes already in the cache (deform-collect, deform-augment)."""
-    return EpisodeWriter(cfg, cache, grip_root, frames_root).finish()
+    writer = EpisodeWriter(cfg, cache, grip_root, frames_root)
+    try:
+        return writer.finish()
+    except BaseException:
+        writer.abandon()  # closed before the caller removes the folders
+        raise
 
 
 def write_card(cfg: ExportConfig, root: Path, counts: dict, command: str) -> None:
