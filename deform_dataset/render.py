@@ -77,51 +77,48 @@ class TopDownRenderer:
         for I in ti.grouped(self.tile_top):
             self.tile_top[I] = -1e9
         for p in range(x.shape[1]):
-            wz, row, col = self.centre_pixel(x, scene, p, ox, oy, oz)
+            wx, wy, wz, row, col = self.centre_pixel(x, scene, p, ox, oy, oz)
             if 0 <= row < s and 0 <= col < s:
                 ti.atomic_max(self.tile_top[row // TOP, col // TOP], wz)
         for p in range(x.shape[1]):
-            if self.on_top(x, scene, p, ox, oy, oz):
-                self.cap(x, scene, p, ox, oy, oz)
+            wx, wy, wz, row, col = self.centre_pixel(x, scene, p, ox, oy, oz)
+            if self.on_top(wz, row, col):
+                self.cap(wx, wy, wz, row, col)
         for I in ti.grouped(self.tile_low):  # the lowest height of each tile, splatted so far
             low = 1e9
             for a, b in ti.ndrange(T, T):
                 low = ti.min(low, self.height[ti.min(I[0] * T + a, s - 1), ti.min(I[1] * T + b, s - 1)])
             self.tile_low[I] = low
         for p in range(x.shape[1]):
-            if not self.on_top(x, scene, p, ox, oy, oz):
-                wz, row, col = self.centre_pixel(x, scene, p, ox, oy, oz)
+            wx, wy, wz, row, col = self.centre_pixel(x, scene, p, ox, oy, oz)
+            if not self.on_top(wz, row, col):
                 r_px, low = self.r_px, 1e9
                 for ti_, tj in ti.ndrange((ti.max(row - r_px, 0) // T, ti.min(row + r_px, s - 1) // T + 1),
                                           (ti.max(col - r_px, 0) // T, ti.min(col + r_px, s - 1) // T + 1)):
                     low = ti.min(low, self.tile_low[ti_, tj])
                 if wz + 1.001 * self.splat_radius >= low:  # 1.001: the cap's sqrt(r * r) may round above r
-                    self.cap(x, scene, p, ox, oy, oz)
+                    self.cap(wx, wy, wz, row, col)
 
     @ti.func
     def centre_pixel(self, x: ti.template(), scene, p, ox, oy, oz):
-        """A particle's height above the floor and the pixel under it (row, column)."""
+        """A particle's position in the world frame and the pixel under it (row, column)."""
         half = self.cfg.view_size / 2
         wx, wy, wz = x[scene, p][0] - ox, x[scene, p][1] - oy, x[scene, p][2] - oz
-        return wz, ti.cast((half - wy) / self.pixel, ti.i32), ti.cast((wx + half) / self.pixel, ti.i32)
+        return wx, wy, wz, ti.cast((half - wy) / self.pixel, ti.i32), ti.cast((wx + half) / self.pixel, ti.i32)
 
     @ti.func
-    def on_top(self, x: ti.template(), scene, p, ox, oy, oz) -> bool:
+    def on_top(self, wz, row, col) -> bool:
         """Among its tile's highest (within a particle spacing), or centred outside the image."""
         s, TOP = self.cfg.image_size, ti.static(TOP_TILE)
-        wz, row, col = self.centre_pixel(x, scene, p, ox, oy, oz)
         top = True
         if 0 <= row < s and 0 <= col < s:
             top = wz >= self.tile_top[row // TOP, col // TOP] - self.spacing
         return top
 
     @ti.func
-    def cap(self, x: ti.template(), scene, p, ox, oy, oz):
+    def cap(self, wx, wy, wz, row_c, col_c):
         """A sphere cap of the splat radius: each pixel it covers keeps the highest cap."""
         s, half, r = self.cfg.image_size, self.cfg.view_size / 2, self.splat_radius
-        wx, wy, wz = x[scene, p][0] - ox, x[scene, p][1] - oy, x[scene, p][2] - oz
-        col_c = ti.cast((wx + half) / self.pixel, ti.i32)
-        row_c = ti.cast((half - wy) / self.pixel, ti.i32)
         for di, dj in ti.ndrange((-self.r_px, self.r_px + 1), (-self.r_px, self.r_px + 1)):
             row, col = row_c + di, col_c + dj
             if 0 <= row < s and 0 <= col < s:
