@@ -240,7 +240,7 @@ class EpisodeWriter:
                                                    robot_type="two_finger_gripper", rgb_encoder=encoder,
                                                    streaming_encoding=True, encoder_queue_maxsize=queue)
         (grip_root / "particles").mkdir()
-        self.written, self.n_frames, self.encode_s, self.start = 0, 0, 0.0, time.perf_counter()
+        self.written, self.n_frames, self.encode_s = 0, 0, 0.0
         self.bar = tqdm(total=cfg.episodes, desc="writing LeRobot datasets", unit="ep")
 
     def write_ready(self) -> None:
@@ -282,7 +282,9 @@ class EpisodeWriter:
                     ds.finalize()
 
     def finish(self) -> dict:
-        """Write the remaining episodes (all must be in the cache) and complete both datasets."""
+        """Write the remaining episodes (all must be in the cache) and complete both datasets;
+        its write_s is this call's time besides encoding."""
+        start, encoded_before = time.perf_counter(), self.encode_s
         self.write_ready()
         self.bar.close()
         if self.written < self.cfg.episodes:
@@ -303,7 +305,8 @@ class EpisodeWriter:
                     "splits": splits(cfg), "dt": cfg.sim.resolved_dt, "dt_limit": cfg.sim.dt_limit}
         (self.grip_root / SIM_META).write_text(json.dumps(sim_meta, indent=2))
         return {"grip_frames": cfg.episodes * (cfg.grips + 1), "control_frames": self.n_frames,
-                "encode_s": self.encode_s, "write_s": time.perf_counter() - self.start - self.encode_s}
+                "encode_s": self.encode_s,
+                "write_s": time.perf_counter() - start - (self.encode_s - encoded_before)}
 
 
 def write_datasets(cfg: ExportConfig, cache: Path, grip_root: Path, frames_root: Path | None) -> dict:
@@ -393,11 +396,9 @@ def export(cfg: ExportConfig, command: str = "deform-export") -> dict:
                     shutil.rmtree(stale)
             writer = EpisodeWriter(cfg, cache, grip_out, frames_out if cfg.frames else None)
             simulated = simulate_all(cfg, cache, on_episode=writer.write_ready)
-            encoded_meanwhile, simulated_at = writer.encode_s, time.perf_counter()
+            encoded_meanwhile = writer.encode_s
             counts = writer.finish()
             write_card(cfg, grip_out, counts, command)
-            encode_after = counts["encode_s"] - encoded_meanwhile
-            counts["write_s"] = time.perf_counter() - simulated_at - encode_after
     except BaseException as e:
         if writer is not None:
             writer.abandon()
